@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from .._quiet import import_pybullet
 from ..errors import SelfModelError
 from .robot import Robot, RobotSpec
 
@@ -15,7 +16,7 @@ WX200_BOUNDS_M = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
 
 
 def _pybullet_data(rel: str) -> str:
-    import pybullet_data
+    _, pybullet_data = import_pybullet()
 
     return str(Path(pybullet_data.getDataPath()) / rel)
 

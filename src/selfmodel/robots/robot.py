@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .._quiet import import_pybullet, quiet_stdout
 from ..errors import SelfModelError
 
 GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_MESH, GEOM_CAPSULE = 2, 3, 4, 5, 7
@@ -180,23 +181,24 @@ class Robot:
     """A robot loaded in a private PyBullet DIRECT client."""
 
     def __init__(self, spec: RobotSpec):
-        import pybullet as pb
-        import pybullet_data
+        pb, pybullet_data = import_pybullet()
 
         self.spec = spec
         self._pb = pb
         search = [Path(pybullet_data.getDataPath())]
         validate_urdf(spec.urdf_path, search)
-        self._cid = pb.connect(pb.DIRECT)
+        with quiet_stdout():
+            self._cid = pb.connect(pb.DIRECT)
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._cid)
         try:
-            self._body = pb.loadURDF(
-                str(spec.urdf_path),
-                basePosition=(0, 0, 0),
-                useFixedBase=True,
-                flags=pb.URDF_USE_SELF_COLLISION,
-                physicsClientId=self._cid,
-            )
+            with quiet_stdout():
+                self._body = pb.loadURDF(
+                    str(spec.urdf_path),
+                    basePosition=(0, 0, 0),
+                    useFixedBase=True,
+                    flags=pb.URDF_USE_SELF_COLLISION,
+                    physicsClientId=self._cid,
+                )
         except pb.error as e:
             pb.disconnect(self._cid)
             raise SelfModelError(f"PyBullet cannot load URDF {spec.urdf_path}: {e}") from None

@@ -206,6 +206,12 @@
     <origin xyz="0.043 0 0" rpy="0 0 0"/>
   </joint>
 
-  <link name="ee_link"/>
+  <link name="ee_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="0.001"/>
+      <inertia ixx="1e-7" ixy="0" ixz="0" iyy="1e-7" iyz="0" izz="1e-7"/>
+    </inertial>
+  </link>
 
 </robot>

@@ -1,0 +1,224 @@
+"""The ``selfmodel`` command line. Every subcommand is a frozen dataclass; ``--help`` shows
+each field's docstring. User errors print one line and exit non-zero."""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import tyro
+
+from .errors import SelfModelError
+
+
+def _print_table(rows: list[list[str]], header: list[str]) -> None:
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        print("  ".join(str(x).ljust(w) for x, w in zip(r, widths)))
+
+
+# ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Robots:
+    """List the robots (`selfmodel robots`) or show one (`selfmodel robots show NAME`)."""
+
+    action: tyro.conf.Positional[Literal["list", "show"]] = "list"
+    """'list' every built-in robot, or 'show' one."""
+    name: tyro.conf.Positional[str | None] = None
+    """With 'show': a built-in name or a URDF path (then also --joints and --ee-link)."""
+    joints: tuple[str, ...] = ()
+    """Active joints, for a robot given by URDF path."""
+    ee_link: str | None = None
+    """End-effector link, for a robot given by URDF path."""
+
+    def run(self) -> None:
+        from .robots import BUILTIN_NAMES, load_robot
+
+        if self.action == "list":
+            for n in BUILTIN_NAMES:
+                r = load_robot(n)
+                print(f"{n:<10} {r.dof} DoF   ee link: {r.spec.ee_link}   urdf: {r.spec.urdf_path}")
+                for j, l, u in zip(r.joint_names, r.q_lower_rad, r.q_upper_rad):
+                    print(f"    {j:<18} [{l:+.4f}, {u:+.4f}] rad")
+                r.close()
+            print("\nAny URDF works too: --robot path/to/robot.urdf --joints J1 J2 ... --ee-link LINK")
+            return
+        if not self.name:
+            raise SelfModelError("usage: selfmodel robots show NAME")
+        r = load_robot(self.name, joints=self.joints or None, ee_link=self.ee_link)
+        d = r.describe()
+        print(f"robot     {d['name']}")
+        print(f"urdf      {d['urdf']}")
+        print(f"dof       {d['dof']}")
+        print(f"ee link   {d['ee_link']}  offset {d['ee_offset_m']} m")
+        lo, hi = r.scene_bounds()
+        print(f"bounds    min {lo.tolist()} max {hi.tolist()} m")
+        _print_table(
+            [[j["name"], f"{j['lower_rad']:+.4f}", f"{j['upper_rad']:+.4f}"] for j in d["joints"]],
+            ["joint", "lower (rad)", "upper (rad)"],
+        )
+
+
+@dataclass(frozen=True)
+class Collect:
+    """Collect a dataset in simulation: random valid poses seen by the depth rig."""
+
+    out: Path
+    """Output dataset folder (refused if it exists, unless --resume or --overwrite)."""
+    robot: str = "wx200"
+    """A built-in robot name or a URDF path."""
+    poses: int = 10000
+    """Number of poses (with --resume: the new total)."""
+    workers: int = 1
+    """Parallel worker processes."""
+    seed: int = 0
+    """Seed of the poses, the sensor noise and the split."""
+    noise: bool = False
+    """Sensor realism: depth noise, camera calibration error, grazing-angle dropout."""
+    resume: bool = False
+    """Continue (or extend) an existing dataset made with the same settings."""
+    overwrite: bool = False
+    """Replace an existing dataset at --out."""
+    rig: Path | None = None
+    """A rig JSON file (cameras, noise, fusion); default: the paper's five cameras."""
+    points: int | None = None
+    """Points kept per pose (default 8192)."""
+    joints: tuple[str, ...] = ()
+    """Active joints, for a robot given by URDF path."""
+    ee_link: str | None = None
+    """End-effector link, for a robot given by URDF path."""
+    shard_size: int = 100
+    """Poses per shard file (the unit of atomic writes and of resume)."""
+    quiet: bool = False
+    """No progress bar."""
+
+    def run(self) -> None:
+        from .data.collect_job import collect_dataset, rig_for
+        from .robots import load_robot
+
+        robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
+        rig = rig_for(robot, self.rig, self.noise, self.points)
+        ds = collect_dataset(
+            self.out,
+            robot,
+            self.poses,
+            rig=rig,
+            seed=self.seed,
+            workers=self.workers,
+            resume=self.resume,
+            overwrite=self.overwrite,
+            shard_size=self.shard_size,
+            progress=not self.quiet,
+        )
+        _print_summary(ds.summary())
+
+
+@dataclass(frozen=True)
+class Info:
+    """Summarize a dataset."""
+
+    data: Path
+    """Dataset folder."""
+    json: bool = False
+    """Print JSON instead of text."""
+
+    def run(self) -> None:
+        from .data import Dataset
+
+        s = Dataset(self.data).summary()
+        if self.json:
+            print(json.dumps(s, indent=2))
+        else:
+            _print_summary(s)
+
+
+@dataclass(frozen=True)
+class ExportPly:
+    """Write one pose's fused cloud (with normals) as a PLY file."""
+
+    data: Path
+    """Dataset folder."""
+    pose: int
+    """Pose index."""
+    out: Path
+    """Output .ply file (refused if it exists, unless --overwrite)."""
+    overwrite: bool = False
+    """Replace an existing file."""
+
+    def run(self) -> None:
+        from .data import Dataset
+
+        if self.out.exists() and not self.overwrite:
+            raise SelfModelError(f"output file exists: {self.out} (use --overwrite to replace it)")
+        ds = Dataset(self.data)
+        try:
+            path = ds.export_ply(self.pose, self.out)
+        except IndexError as e:
+            raise SelfModelError(str(e)) from None
+        print(f"wrote {path} ({ds.points_per_pose} points with normals)")
+
+
+@dataclass(frozen=True)
+class Demo:
+    """The tour on the built-in arm: collect a small dataset and summarize it."""
+
+    out: Path = Path("runs/demo")
+    """Demo folder (reused if it exists)."""
+    poses: int = 300
+    """Poses to collect."""
+    workers: int = 2
+    """Parallel worker processes."""
+
+    def run(self) -> None:
+        from .data.collect_job import collect_dataset, rig_for
+        from .robots import load_robot
+
+        robot = load_robot("wx200")
+        data = self.out / "data"
+        print(f"[demo] collecting {self.poses} poses of wx200 with the paper's five-camera rig into {data}")
+        resume = (data / "dataset.json").exists()
+        ds = collect_dataset(data, robot, self.poses, rig=rig_for(robot), workers=self.workers, resume=resume)
+        _print_summary(ds.summary())
+        ply = self.out / "pose0.ply"
+        ds.export_ply(0, ply)
+        print(f"[demo] pose 0 as a point cloud with normals: {ply}")
+
+
+def _print_summary(s: dict) -> None:
+    print(f"dataset        {s['path']}")
+    print(f"robot          {s['robot']} ({s['dof']} DoF: {', '.join(s['joints'])})")
+    print(f"poses          {s['poses']}  (train {s['split']['train']}, val {s['split']['val']}, test {s['split']['test']})")
+    print(f"points/pose    {s['points_per_pose']}  (mean distinct 2 mm voxels seen: {s['voxels_observed_mean']:.0f})")
+    print(f"bounds (m)     min {s['bounds_m'][0]}  max {s['bounds_m'][1]}")
+    print(f"source         {s['source']}{'  (sensor noise on)' if s['noise'] else ''}")
+    print(f"on disk        {s['bytes_on_disk'] / 1e6:.1f} MB  ({s['bytes_per_pose'] / 1e3:.1f} kB per pose)")
+
+
+COMMANDS = Union[
+    Annotated[Robots, tyro.conf.subcommand("robots")],
+    Annotated[Collect, tyro.conf.subcommand("collect")],
+    Annotated[Info, tyro.conf.subcommand("info")],
+    Annotated[ExportPly, tyro.conf.subcommand("export-ply")],
+    Annotated[Demo, tyro.conf.subcommand("demo")],
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(COMMANDS, args=argv, prog="selfmodel", description="Full-body visual self-models of robots.")
+    try:
+        args.run()
+    except SelfModelError as e:
+        print(f"selfmodel: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("selfmodel: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

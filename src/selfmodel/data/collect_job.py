@@ -1,0 +1,293 @@
+"""Collect a dataset in simulation: random valid poses, seen by the rig, written as shards.
+
+Pose ``i`` depends only on (seed, i), so the same seed gives the same data whatever the
+number of workers, and a resumed or extended collection equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import shutil
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..collect.rig import RigConfig
+from ..collect.simulator import Simulator
+from ..errors import SelfModelError
+from ..normalizer import Normalizer
+from ..robots import Robot, RobotSpec
+from .format import (
+    FORMAT,
+    VERSION,
+    Dataset,
+    atomic_write_json,
+    clean_temporary,
+    list_shards,
+    make_split,
+    missing_ranges,
+    read_manifest,
+    write_shard,
+)
+
+
+class Interrupted(SelfModelError):
+    exit_code = 130
+
+
+# ----------------------------------------------------------------------------------------
+# output folder rules
+# ----------------------------------------------------------------------------------------
+def prepare_output(out: Path, *, resume: bool, overwrite: bool) -> bool:
+    """Check or create the output folder. Returns True when an existing dataset is resumed.
+    Never deletes anything that is not a selfmodel dataset."""
+    out = Path(out)
+    if resume and overwrite:
+        raise SelfModelError("--resume and --overwrite exclude each other")
+    if out.exists() and not out.is_dir():
+        raise SelfModelError(f"output path exists and is not a folder: {out}")
+    if out.is_dir():
+        has_manifest = (out / "dataset.json").exists()
+        entries = [p for p in out.iterdir()]
+        if has_manifest:
+            read_manifest(out)  # refuse to touch something that only looks like a dataset
+            if resume:
+                return True
+            if overwrite:
+                shutil.rmtree(out / "shards", ignore_errors=True)
+                for f in ("dataset.json", "split.json"):
+                    (out / f).unlink(missing_ok=True)
+                return False
+            raise SelfModelError(
+                f"a dataset already exists at {out}; use --resume to continue or extend it, or --overwrite to replace it"
+            )
+        if resume:
+            raise SelfModelError(f"nothing to resume: {out} holds no selfmodel dataset")
+        if entries:
+            if overwrite:
+                raise SelfModelError(f"refusing to overwrite {out}: it is not a selfmodel dataset")
+            raise SelfModelError(f"output folder exists and is not empty: {out}")
+    else:
+        if resume:
+            raise SelfModelError(f"nothing to resume: {out} does not exist")
+        try:
+            out.mkdir(parents=True)
+        except (PermissionError, OSError) as e:
+            raise SelfModelError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    probe = out / ".write-probe"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise SelfModelError(f"cannot write to output folder {out}: {e.strerror or e}") from None
+    return False
+
+
+def base_manifest(robot: Robot, rig: RigConfig, bounds, seed: int, source: str) -> dict:
+    from ..robots.robot import urdf_sha256
+
+    norm = Normalizer(
+        bounds_min_m=tuple(map(float, bounds[0])),
+        bounds_max_m=tuple(map(float, bounds[1])),
+        q_lower_rad=tuple(map(float, robot.q_lower_rad)),
+        q_upper_rad=tuple(map(float, robot.q_upper_rad)),
+    )
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "source": source,
+        "robot": robot.spec.to_dict(),
+        "urdf_sha256": urdf_sha256(robot.spec.urdf_path),
+        "joint_names": list(robot.joint_names),
+        "link_names": list(robot.link_names),
+        "normalizer": norm.to_dict(),
+        "rig": rig.to_dict(),
+        "points_per_pose": int(rig.fusion.points_per_pose),
+        "seed": int(seed),
+    }
+
+
+_COMPARED = ("format", "version", "source", "robot", "urdf_sha256", "rig", "points_per_pose", "seed", "normalizer")
+
+
+def check_compatible(old: dict, new: dict, out: Path) -> None:
+    for k in _COMPARED:
+        if old.get(k) != new.get(k):
+            raise SelfModelError(
+                f"cannot resume {out}: it was made with a different {k} "
+                f"(stored {_short(old.get(k))}, asked {_short(new.get(k))})"
+            )
+
+
+def _short(v) -> str:
+    s = str(v)
+    return s if len(s) < 60 else s[:57] + "..."
+
+
+# ----------------------------------------------------------------------------------------
+# workers
+# ----------------------------------------------------------------------------------------
+_SIM: Simulator | None = None
+_OUT: Path | None = None
+_COUNTER = None
+
+
+def _simulate_range(sim: Simulator, start: int, end: int, counter=None) -> dict[str, np.ndarray]:
+    obs = []
+    for i in range(start, end):
+        obs.append(sim.sample_and_observe(i))
+        if counter is not None:
+            with counter.get_lock():
+                counter.value += 1
+    return {
+        "joints_rad": np.stack([o.q_rad for o in obs]),
+        "points_m": np.stack([o.points_m for o in obs]),
+        "normals": np.stack([o.normals for o in obs]),
+        "n_voxels": np.array([o.n_voxels for o in obs]),
+        "ee_m": np.stack([o.ee_m for o in obs]),
+        "T_world_link": np.stack([o.T_world_link for o in obs]),
+    }
+
+
+def _worker_init(spec_dict: dict, rig_dict: dict, bounds, seed: int, out: str, counter) -> None:
+    global _SIM, _OUT, _COUNTER
+    robot = Robot(RobotSpec.from_dict(spec_dict))
+    _SIM = Simulator(robot, RigConfig.from_dict(rig_dict), bounds, seed)
+    _OUT, _COUNTER = Path(out), counter
+
+
+def _worker_task(rng_range: tuple[int, int]) -> tuple[int, int]:
+    assert _SIM is not None and _OUT is not None
+    s, e = rng_range
+    write_shard(_OUT, s, _simulate_range(_SIM, s, e, _COUNTER))
+    return s, e
+
+
+class _Counter:
+    """The in-process stand-in for a shared counter."""
+
+    def __init__(self):
+        self.value = 0
+
+    def get_lock(self):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
+# ----------------------------------------------------------------------------------------
+def collect_dataset(
+    out: str | Path,
+    robot: Robot,
+    poses: int,
+    *,
+    rig: RigConfig | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    resume: bool = False,
+    overwrite: bool = False,
+    shard_size: int = 100,
+    progress: bool = True,
+) -> Dataset:
+    """Collect ``poses`` observations of ``robot`` into ``out`` and return the dataset."""
+    out = Path(out)
+    if poses < 1:
+        raise SelfModelError(f"--poses must be at least 1; got {poses}")
+    if workers < 1:
+        raise SelfModelError(f"--workers must be at least 1; got {workers}")
+    if shard_size < 1:
+        raise SelfModelError(f"shard size must be at least 1; got {shard_size}")
+    bounds = robot.scene_bounds()
+    if rig is None:
+        rig = RigConfig()
+        if robot.spec.bounds_m is None:
+            rig = rig.fitted_to(*bounds)
+    rig.validate()
+    manifest = base_manifest(robot, rig, bounds, seed, "sim")
+    resumed = prepare_output(out, resume=resume, overwrite=overwrite)
+    if resumed:
+        old = read_manifest(out)
+        check_compatible(old, manifest, out)
+        clean_temporary(out)
+    manifest["target_poses"] = max(int(poses), covered(out)) if resumed else int(poses)
+    atomic_write_json(out / "dataset.json", manifest)
+
+    todo = missing_ranges(list_shards(out), poses, shard_size)
+    done_before = poses - sum(e - s for s, e in todo)
+    bar = _progress(poses, done_before, progress)
+    try:
+        if workers == 1 or len(todo) <= 1:
+            sim = Simulator(robot, rig, bounds, seed)
+            counter = _Counter()
+            last = 0
+            for s, e in todo:
+                write_shard(out, s, _simulate_range(sim, s, e, counter))
+                bar.update(counter.value - last)
+                last = counter.value
+        else:
+            ctx = mp.get_context("spawn")
+            counter = ctx.Value("q", 0)
+            with ctx.Pool(
+                workers,
+                initializer=_worker_init,
+                initargs=(robot.spec.to_dict(), rig.to_dict(), [list(map(float, b)) for b in bounds], seed, str(out), counter),
+            ) as pool:
+                pending = pool.map_async(_worker_task, todo, chunksize=1)
+                last = 0
+                while not pending.ready():
+                    pending.wait(0.25)
+                    v = counter.value
+                    bar.update(v - last)
+                    last = v
+                pending.get()  # re-raise a worker's error here
+                bar.update(counter.value - last)
+    except KeyboardInterrupt:
+        bar.close()
+        clean_temporary(out)
+        have = covered(out)
+        raise Interrupted(f"interrupted: {have} of {poses} poses are saved in {out}; continue with --resume") from None
+    finally:
+        bar.close()
+    n = covered(out)
+    atomic_write_json(out / "split.json", make_split(n, seed))
+    return Dataset(out)
+
+
+def covered(out: Path) -> int:
+    from .format import covered_prefix
+
+    return covered_prefix(list_shards(out))
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit="pose",
+        desc="collect",
+        disable=not enabled,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        smoothing=0.1,
+        mininterval=0.5,
+    )
+
+
+def rig_for(robot: Robot, rig_path: str | Path | None = None, noise: bool = False, points_per_pose: int | None = None) -> RigConfig:
+    """The rig a collect job uses: a user's JSON, or the paper's (fitted to other robots' bounds)."""
+    rig = RigConfig.from_json(rig_path) if rig_path else RigConfig()
+    if rig_path is None and robot.spec.bounds_m is None:
+        rig = rig.fitted_to(*robot.scene_bounds())
+    if noise:
+        rig = replace(rig, noise=replace(rig.noise, enabled=True))
+    if points_per_pose is not None:
+        if points_per_pose < 1:
+            raise SelfModelError(f"--points must be at least 1; got {points_per_pose}")
+        rig = replace(rig, fusion=replace(rig.fusion, points_per_pose=int(points_per_pose)))
+    rig.validate()
+    return rig
+

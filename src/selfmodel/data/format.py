@@ -1,0 +1,393 @@
+"""The on-disk dataset: a folder of memory-mappable shards and a JSON manifest.
+
+Layout (format ``selfmodel-dataset``, version 1)::
+
+    DIR/
+      dataset.json                  manifest: robot, joint names, link names, normalizer
+                                    (scene bounds + joint limits), rig, seed, points per pose,
+                                    source, target pose count
+      split.json                    {"train": [...], "val": [...], "test": [...]} pose indices
+      shards/
+        poses_0000000_0000100/      poses [0, 100), one .npy file per field:
+          joints_rad.npy            (P, dof)        float64  commanded joint angles
+          points_m.npy              (P, N, 3)       float32  fused cloud, world metres
+          normals.npy               (P, N, 3)       float16  unit outward normals
+          n_voxels.npy              (P,)            int32    distinct 2 mm voxels observed
+          ee_m.npy                  (P, 3)          float64  end-effector point (NaN: unknown)
+          T_world_link.npy          (P, L, 4, 4)    float32  link frames (only when known)
+
+Every shard is written into a temporary folder and renamed into place, and the manifest is
+replaced atomically, so a killed job leaves only whole shards. Shards may have any length;
+together they cover poses 0..n-1 without gaps. Appending adds shards.
+
+The ground truth (``ee_m``, ``T_world_link``) is for evaluation and the end-effector head;
+the self-model never reads it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from bisect import bisect_right
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import SelfModelError
+from ..normalizer import Normalizer
+from ..robots import Robot, RobotSpec, spec_from_record
+
+FORMAT = "selfmodel-dataset"
+VERSION = 1
+SHARD_RE = re.compile(r"^poses_(\d{7})_(\d{7})$")
+FIELDS = ("joints_rad", "points_m", "normals", "n_voxels", "ee_m")
+OPTIONAL_FIELDS = ("T_world_link",)
+SPLIT_BLOCK = 20  # every 20 consecutive poses: 18 train, 1 val, 1 test
+SPLIT_COUNTS = {"train": 18, "val": 1, "test": 1}
+
+
+# ----------------------------------------------------------------------------------------
+# atomic writes
+# ----------------------------------------------------------------------------------------
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file so that it is either absent/old or complete, never half-written."""
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except FileNotFoundError:
+        raise SelfModelError(f"folder does not exist: {path.parent}") from None
+    except PermissionError:
+        raise SelfModelError(f"cannot write to {path.parent}: permission denied") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def shard_name(start: int, end: int) -> str:
+    return f"poses_{start:07d}_{end:07d}"
+
+
+def write_shard(root: Path, start: int, arrays: dict[str, np.ndarray]) -> Path:
+    """Write poses [start, start + P) atomically as one shard; returns its folder."""
+    P = len(arrays["joints_rad"])
+    for k in FIELDS:
+        if k not in arrays:
+            raise ValueError(f"shard lacks field {k}")
+        if len(arrays[k]) != P:
+            raise ValueError(f"shard field {k} has {len(arrays[k])} rows, expected {P}")
+    shards = Path(root) / "shards"
+    shards.mkdir(parents=True, exist_ok=True)
+    final = shards / shard_name(start, start + P)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=shards))
+    try:
+        dtypes = {"joints_rad": np.float64, "points_m": np.float32, "normals": np.float16,
+                  "n_voxels": np.int32, "ee_m": np.float64, "T_world_link": np.float32}
+        for k, a in arrays.items():
+            if a is None:
+                continue
+            with open(tmp / f"{k}.npy", "wb") as f:
+                np.save(f, np.ascontiguousarray(a, dtype=dtypes[k]))
+                f.flush()
+                os.fsync(f.fileno())
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def clean_temporary(root: Path) -> None:
+    """Remove leftovers of a killed writer (temporary shard folders)."""
+    shards = Path(root) / "shards"
+    if shards.is_dir():
+        for p in shards.iterdir():
+            if p.name.startswith(".tmp-"):
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def list_shards(root: Path) -> list[tuple[int, int, Path]]:
+    shards = Path(root) / "shards"
+    out = []
+    if shards.is_dir():
+        for p in shards.iterdir():
+            m = SHARD_RE.match(p.name)
+            if m and p.is_dir():
+                out.append((int(m.group(1)), int(m.group(2)), p))
+    return sorted(out)
+
+
+def covered_prefix(shards: list[tuple[int, int, Path]]) -> int:
+    """Number of poses 0..n-1 covered without a gap."""
+    n = 0
+    for s, e, _ in shards:
+        if s != n:
+            break
+        n = e
+    return n
+
+
+def missing_ranges(shards: list[tuple[int, int, Path]], target: int, chunk: int) -> list[tuple[int, int]]:
+    """Pose ranges [s, e) of at most ``chunk`` poses not yet covered below ``target``."""
+    have = np.zeros(target, bool)
+    for s, e, _ in shards:
+        have[s : min(e, target)] = True
+    out = []
+    i = 0
+    while i < target:
+        if have[i]:
+            i += 1
+            continue
+        j = i
+        while j < target and not have[j] and j - i < chunk:
+            j += 1
+        out.append((i, j))
+        i = j
+    return out
+
+
+def make_split(n: int, seed: int) -> dict[str, list[int]]:
+    """Seeded 90 / 5 / 5 split, stable under appending: each block of 20 consecutive poses
+    is split 18 / 1 / 1 by a permutation drawn from (seed, block)."""
+    labels = np.array(["train"] * SPLIT_COUNTS["train"] + ["val"] * SPLIT_COUNTS["val"] + ["test"] * SPLIT_COUNTS["test"])
+    out: dict[str, list[int]] = {"train": [], "val": [], "test": []}
+    for b in range(0, n, SPLIT_BLOCK):
+        perm = np.random.default_rng(np.random.SeedSequence([int(seed), 2, b // SPLIT_BLOCK])).permutation(SPLIT_BLOCK)
+        for k in range(b, min(b + SPLIT_BLOCK, n)):
+            out[str(labels[perm[k - b]])].append(k)
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# the manifest
+# ----------------------------------------------------------------------------------------
+def read_manifest(root: Path) -> dict:
+    root = Path(root)
+    if not root.exists():
+        raise SelfModelError(f"dataset not found: {root}")
+    if not root.is_dir():
+        raise SelfModelError(f"dataset path is not a folder: {root}")
+    mpath = root / "dataset.json"
+    if not mpath.exists():
+        raise SelfModelError(f"{root} is not a selfmodel dataset (no dataset.json)")
+    try:
+        m = json.loads(mpath.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SelfModelError(f"cannot read {mpath}: {e}") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise SelfModelError(f"{mpath} is not a selfmodel dataset manifest")
+    if m.get("version") != VERSION:
+        raise SelfModelError(f"{mpath} has format version {m.get('version')}; this selfmodel reads version {VERSION}")
+    for k in ("robot", "normalizer", "link_names", "points_per_pose", "seed"):
+        if k not in m:
+            raise SelfModelError(f"{mpath} lacks the field {k!r}")
+    return m
+
+
+# ----------------------------------------------------------------------------------------
+# reading
+# ----------------------------------------------------------------------------------------
+@dataclass
+class Pose:
+    """One observation: what the robot commanded and what the cameras saw, plus ground truth."""
+
+    index: int
+    joints_rad: np.ndarray
+    """(dof,) commanded joint angles."""
+    points_m: np.ndarray
+    """(N, 3) fused cloud, world metres."""
+    normals: np.ndarray
+    """(N, 3) unit outward normals."""
+    ee_m: np.ndarray
+    """(3,) end-effector point, world metres (NaN when unknown). Ground truth."""
+    T_world_link: np.ndarray | None
+    """(L, 4, 4) link frames, or None when unknown. Ground truth."""
+
+
+class Dataset:
+    """A selfmodel dataset folder (see the module docstring for the layout)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path)
+        self._shards = list_shards(self.path)
+        n = covered_prefix(self._shards)
+        if n == 0:
+            raise SelfModelError(f"dataset {self.path} holds no poses yet")
+        self._shards = [s for s in self._shards if s[1] <= n]
+        self._starts = [s for s, _, _ in self._shards]
+        self._n = n
+        self._cache: dict[tuple[int, str], np.ndarray | None] = {}
+        self.normalizer = Normalizer.from_dict(self.manifest["normalizer"])
+        self.robot_spec: RobotSpec = spec_from_record(self.manifest["robot"])
+        self._robot: Robot | None = None
+        self._split: dict[str, np.ndarray] | None = None
+        self._joints: np.ndarray | None = None
+
+    # ----- metadata -----------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def dof(self) -> int:
+        return len(self.robot_spec.active_joints)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.robot_spec.active_joints
+
+    @property
+    def link_names(self) -> list[str]:
+        return list(self.manifest["link_names"])
+
+    @property
+    def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.normalizer.bounds_min_m), np.asarray(self.normalizer.bounds_max_m)
+
+    @property
+    def points_per_pose(self) -> int:
+        return int(self.manifest["points_per_pose"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.manifest["seed"])
+
+    @property
+    def robot(self) -> Robot:
+        """The robot in PyBullet (ground truth; loaded on first use)."""
+        if self._robot is None:
+            self._robot = Robot(self.robot_spec)
+        return self._robot
+
+    @property
+    def split(self) -> dict[str, np.ndarray]:
+        """Pose indices of the stored 90 / 5 / 5 split (restricted to the poses present)."""
+        if self._split is None:
+            sp = self.path / "split.json"
+            if sp.exists():
+                try:
+                    d = json.loads(sp.read_text())
+                    self._split = {k: np.asarray([i for i in d[k] if i < self._n], dtype=np.int64) for k in ("train", "val", "test")}
+                except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+                    raise SelfModelError(f"cannot read {sp}: {e}") from None
+            else:
+                self._split = {k: np.asarray(v, np.int64) for k, v in make_split(self._n, self.seed).items()}
+        return self._split
+
+    # ----- arrays -------------------------------------------------------------------------
+    def _array(self, shard: int, field: str) -> np.ndarray | None:
+        key = (shard, field)
+        if key not in self._cache:
+            f = self._shards[shard][2] / f"{field}.npy"
+            if not f.exists():
+                if field in OPTIONAL_FIELDS:
+                    self._cache[key] = None
+                    return None
+                raise SelfModelError(f"dataset shard {f.parent} lacks {f.name}")
+            try:
+                a = np.load(f, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError) as e:
+                raise SelfModelError(f"unreadable or truncated dataset file {f}: {e}") from None
+            s, e, _ = self._shards[shard]
+            if len(a) != e - s:
+                raise SelfModelError(f"dataset file {f} holds {len(a)} poses, expected {e - s}")
+            self._cache[key] = a
+        return self._cache[key]
+
+    def _locate(self, i: int) -> tuple[int, int]:
+        if not isinstance(i, (int, np.integer)):
+            raise TypeError("pose index must be an integer")
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(f"pose {i} is out of range for a dataset of {self._n} poses")
+        k = bisect_right(self._starts, int(i)) - 1
+        return k, int(i) - self._starts[k]
+
+    def __getitem__(self, i: int) -> Pose:
+        k, r = self._locate(i)
+        T = self._array(k, "T_world_link")
+        return Pose(
+            index=int(i) % self._n,
+            joints_rad=np.array(self._array(k, "joints_rad")[r]),
+            points_m=np.array(self._array(k, "points_m")[r], dtype=np.float64),
+            normals=np.array(self._array(k, "normals")[r], dtype=np.float64),
+            ee_m=np.array(self._array(k, "ee_m")[r]),
+            T_world_link=None if T is None else np.array(T[r], dtype=np.float64),
+        )
+
+    def gather(self, field: str, indices) -> np.ndarray:
+        """Stack ``field`` of the given poses (vectorized per shard): e.g. ``gather("points_m", idx)``."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= self._n):
+            raise IndexError(f"pose indices out of range for a dataset of {self._n} poses")
+        shard_of = np.searchsorted(np.asarray(self._starts), idx, side="right") - 1
+        out = None
+        for k in np.unique(shard_of):
+            a = self._array(int(k), field)
+            if a is None:
+                raise SelfModelError(f"dataset {self.path} has no {field}")
+            sel = np.flatnonzero(shard_of == k)
+            rows = idx[sel] - self._starts[k]
+            block = a[rows]
+            if out is None:
+                out = np.empty((len(idx),) + a.shape[1:], dtype=a.dtype)
+            out[sel] = block
+        if out is None:
+            a = self._array(0, field)
+            out = np.empty((0,) + a.shape[1:], dtype=a.dtype)
+        return out
+
+    @property
+    def joints_rad(self) -> np.ndarray:
+        """(n, dof) commanded joint angles of every pose."""
+        if self._joints is None:
+            self._joints = self.gather("joints_rad", np.arange(self._n))
+        return self._joints
+
+    @property
+    def has_link_transforms(self) -> bool:
+        return self._array(0, "T_world_link") is not None
+
+    # ----- export -------------------------------------------------------------------------
+    def export_ply(self, i: int, path: str | os.PathLike) -> Path:
+        """Write pose ``i``'s cloud with normals as a binary PLY file."""
+        from .ply import write_ply
+
+        p = self[i]
+        return write_ply(path, p.points_m, p.normals)
+
+    def summary(self) -> dict:
+        nv = self.gather("n_voxels", np.arange(self._n))
+        sizes = sum(f.stat().st_size for _, _, d in self._shards for f in d.iterdir())
+        sp = self.split
+        return {
+            "path": str(self.path),
+            "robot": self.robot_spec.name,
+            "dof": self.dof,
+            "joints": list(self.joint_names),
+            "poses": self._n,
+            "points_per_pose": self.points_per_pose,
+            "split": {k: int(len(v)) for k, v in sp.items()},
+            "bounds_m": [list(map(float, b)) for b in self.bounds_m],
+            "source": self.manifest.get("source", "sim"),
+            "noise": bool(self.manifest.get("rig", {}).get("noise", {}).get("enabled", False)),
+            "voxels_observed_mean": float(nv.mean()),
+            "bytes_on_disk": int(sizes),
+            "bytes_per_pose": float(sizes / self._n),
+            "has_link_transforms": self.has_link_transforms,
+        }
