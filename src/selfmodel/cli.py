@@ -217,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("selfmodel: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `selfmodel robots | head`
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     return 0
 
 
