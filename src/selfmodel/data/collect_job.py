@@ -6,6 +6,7 @@ number of workers, and a resumed or extended collection equals an uninterrupted 
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import shutil
 import sys
@@ -113,6 +114,7 @@ _COMPARED = ("format", "version", "source", "robot", "urdf_sha256", "rig", "poin
 
 
 def check_compatible(old: dict, new: dict, out: Path) -> None:
+    new = json.loads(json.dumps(new))  # tuples -> lists, as stored
     for k in _COMPARED:
         if old.get(k) != new.get(k):
             raise SelfModelError(

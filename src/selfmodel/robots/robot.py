@@ -476,11 +476,12 @@ class Robot:
         T = self.link_transforms(q)
         moving = [l for l in range(self.num_links) if l not in self.static_links]
         hull = self._hull_points(T, moving)
-        if len(hull) and hull[:, 2].min() < -1e-6:
+        if len(hull) and hull[:, 2].min() < -1e-4:
             return False
         if bounds is not None:
             allp = self._hull_points(T, range(self.num_links))
-            if np.any(allp < np.asarray(bounds[0]) - 1e-9) or np.any(allp > np.asarray(bounds[1]) + 1e-9):
+            tol = 1e-3  # mesh bases may dip a few micrometres below z = 0
+            if np.any(allp < np.asarray(bounds[0]) - tol) or np.any(allp > np.asarray(bounds[1]) + tol):
                 return False
         return not self.in_self_collision(q)
 
