@@ -86,7 +86,7 @@ class Collect:
     rig: Path | None = None
     """A rig JSON file (cameras, noise, fusion); default: the paper's five cameras."""
     points: int | None = None
-    """Points kept per pose (default 8192)."""
+    """Points kept per pose (default 16384)."""
     joints: tuple[str, ...] = ()
     """Active joints, for a robot given by URDF path."""
     ee_link: str | None = None
@@ -112,6 +112,52 @@ class Collect:
             resume=self.resume,
             overwrite=self.overwrite,
             shard_size=self.shard_size,
+            progress=not self.quiet,
+        )
+        _print_summary(ds.summary())
+
+
+@dataclass(frozen=True)
+class Ingest:
+    """Ingest real recordings (depth images, point clouds, or the paper's official data) as a dataset."""
+
+    format: Literal["depth", "cloud", "official"]
+    """'depth' (cameras + depth images), 'cloud' (fused clouds) or 'official' (the paper's release); see the README."""
+    src: Path
+    """Source folder of the recording."""
+    out: Path
+    """Output dataset folder (refused if it exists, unless --overwrite)."""
+    robot: str = "wx200"
+    """A built-in robot name or a URDF path."""
+    joints: tuple[str, ...] = ()
+    """Active joints, for a robot given by URDF path."""
+    ee_link: str | None = None
+    """End-effector link, for a robot given by URDF path."""
+    points: int | None = None
+    """Points kept per pose (default 16384)."""
+    bounds: tuple[float, float, float, float, float, float] | None = None
+    """Scene bounds, world metres: XMIN YMIN ZMIN XMAX YMAX ZMAX (default: the robot's); points outside are dropped."""
+    seed: int = 0
+    """Seed of the point selection, the mesh sampling and the split."""
+    overwrite: bool = False
+    """Replace an existing dataset at --out (only once the new one is complete)."""
+    quiet: bool = False
+    """No progress bar."""
+
+    def run(self) -> None:
+        from .data.ingest import ingest_dataset
+        from .robots import load_robot
+
+        robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
+        ds = ingest_dataset(
+            self.format,
+            self.src,
+            self.out,
+            robot,
+            points_per_pose=self.points,
+            bounds_m=self.bounds,
+            seed=self.seed,
+            overwrite=self.overwrite,
             progress=not self.quiet,
         )
         _print_summary(ds.summary())
@@ -201,6 +247,7 @@ def _print_summary(s: dict) -> None:
 COMMANDS = Union[
     Annotated[Robots, tyro.conf.subcommand("robots")],
     Annotated[Collect, tyro.conf.subcommand("collect")],
+    Annotated[Ingest, tyro.conf.subcommand("ingest")],
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[ExportPly, tyro.conf.subcommand("export-ply")],
     Annotated[Demo, tyro.conf.subcommand("demo")],

@@ -104,7 +104,7 @@ def test_resume_after_a_kill(tmp_path, small_rig_json):
     proc.wait()
     n_before = len(list_shards(out))
     assert 2 <= n_before < 15, "the collection was not interrupted mid-way"
-    saved = {s: np.load(p / "points_m.npy") for s, _, p in list_shards(out)}
+    saved = {s: np.load(p / "points_q.npy") for s, _, p in list_shards(out)}
     from selfmodel.cli import main
 
     assert main(cmd[3:-1] + ["--resume", "--quiet"]) == 0
@@ -114,7 +114,7 @@ def test_resume_after_a_kill(tmp_path, small_rig_json):
     # finished shards were kept as they were, and the result equals an uninterrupted run
     for s, _, p in list_shards(out):
         if s in saved:
-            np.testing.assert_array_equal(np.load(p / "points_m.npy"), saved[s])
+            np.testing.assert_array_equal(np.load(p / "points_q.npy"), saved[s])
     assert main(["collect", "--out", str(tmp_path / "ref"), "--poses", "60", "--rig", str(small_rig_json),
                  "--shard-size", "4", "--seed", "5", "--quiet"]) == 0
     np.testing.assert_array_equal(ds.gather("points_m", range(60)), Dataset(tmp_path / "ref").gather("points_m", range(60)))
@@ -131,7 +131,7 @@ def test_ply_export_round_trip(tmp_path, wx200):
 def test_truncated_or_missing_files_give_clear_errors(tmp_path, wx200):
     out = tmp_path / "d"
     _collect(out, wx200, 5, shard_size=5)
-    f = list_shards(out)[0][2] / "points_m.npy"
+    f = list_shards(out)[0][2] / "points_q.npy"
     f.write_bytes(f.read_bytes()[:1000])
     with pytest.raises(SelfModelError, match="truncated"):
         Dataset(out)[0]

@@ -131,13 +131,13 @@ class FusionConfig:
 
     voxel_m: float = 0.002
     """Voxel size for evening out the density: one observed point is kept per voxel."""
-    points_per_pose: int = 8192
+    points_per_pose: int = 16384
     """Points stored per pose (drawn from the voxels without replacement while there are
     enough, then repeated)."""
     normals: str = "auto"
     """'image' (from neighbouring pixels of each depth image), 'cloud' (PCA over the fused
     cloud's nearest neighbours) or 'auto' (image without noise, cloud with noise)."""
-    cloud_normal_k: int = 16
+    cloud_normal_k: int = 32
     """Neighbours for 'cloud' normals."""
 
 

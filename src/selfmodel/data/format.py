@@ -10,13 +10,19 @@ Layout (format ``selfmodel-dataset``, version 1)::
       shards/
         poses_0000000_0000100/      poses [0, 100), one .npy file per field:
           joints_rad.npy            (P, dof)        float64  commanded joint angles
-          points_m.npy              (P, N, 3)       float32  fused cloud, world metres
-          normals.npy               (P, N, 3)       float16  unit outward normals
+          points_q.npy              (P, N, 3)       uint16   fused cloud, quantized in the
+                                                             scene bounds: p_m = bounds_min_m
+                                                             + q * (bounds_max_m - bounds_min_m)
+                                                             / 65535 (steps of ~0.014 mm for
+                                                             the wx200's 0.9 m bounds)
+          normals_q.npy             (P, N, 3)       int8     unit outward normals x 127
           n_voxels.npy              (P,)            int32    distinct 2 mm voxels observed
           ee_m.npy                  (P, 3)          float64  end-effector point (NaN: unknown)
           T_world_link.npy          (P, L, 4, 4)    float32  link frames (only when known)
 
-Every shard is written into a temporary folder and renamed into place, and the manifest is
+Points and normals are quantized on disk (9 bytes a point instead of 24) and returned as
+floats by :class:`Dataset`; :func:`write_shard` takes floats and quantizes them with the
+bounds in the folder's ``dataset.json`` (written first). Every shard is written into a temporary folder and renamed into place, and the manifest is
 replaced atomically, so a killed job leaves only whole shards. Shards may have any length;
 together they cover poses 0..n-1 without gaps. Appending adds shards.
 
@@ -46,6 +52,10 @@ FORMAT = "selfmodel-dataset"
 VERSION = 1
 SHARD_RE = re.compile(r"^poses_(\d{7})_(\d{7})$")
 FIELDS = ("joints_rad", "points_m", "normals", "n_voxels", "ee_m")
+#: Fields stored quantized: (file stem, on-disk dtype).
+QUANTIZED = {"points_m": ("points_q", np.uint16), "normals": ("normals_q", np.int8)}
+POINT_LEVELS = 65535
+NORMAL_LEVELS = 127
 OPTIONAL_FIELDS = ("T_world_link",)
 SPLIT_BLOCK = 20  # every 20 consecutive poses: 18 train, 1 val, 1 test
 SPLIT_COUNTS = {"train": 18, "val": 1, "test": 1}
@@ -82,26 +92,65 @@ def shard_name(start: int, end: int) -> str:
     return f"poses_{start:07d}_{end:07d}"
 
 
+class Quantizer:
+    """Storage encoding of points (uint16 in the scene bounds) and normals (int8)."""
+
+    def __init__(self, bounds_min_m, bounds_max_m):
+        self.lo = np.asarray(bounds_min_m, dtype=np.float64)
+        self.step = (np.asarray(bounds_max_m, dtype=np.float64) - self.lo) / POINT_LEVELS
+
+    @classmethod
+    def of(cls, root: Path) -> "Quantizer":
+        n = read_manifest(root)["normalizer"]
+        return cls(n["bounds_min_m"], n["bounds_max_m"])
+
+    def encode_points(self, p_m: np.ndarray) -> np.ndarray:
+        q = np.rint((np.asarray(p_m, dtype=np.float64) - self.lo) / self.step)
+        return np.clip(q, 0, POINT_LEVELS).astype(np.uint16)
+
+    def decode_points(self, q: np.ndarray, dtype=np.float64) -> np.ndarray:
+        return (q.astype(dtype) * self.step.astype(dtype) + self.lo.astype(dtype)).astype(dtype)
+
+    @staticmethod
+    def encode_normals(n: np.ndarray) -> np.ndarray:
+        return np.clip(np.rint(np.asarray(n, dtype=np.float64) * NORMAL_LEVELS), -NORMAL_LEVELS, NORMAL_LEVELS).astype(np.int8)
+
+    @staticmethod
+    def decode_normals(q: np.ndarray, dtype=np.float64) -> np.ndarray:
+        n = q.astype(dtype)
+        return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), np.asarray(1e-12, dtype))
+
+
 def write_shard(root: Path, start: int, arrays: dict[str, np.ndarray]) -> Path:
-    """Write poses [start, start + P) atomically as one shard; returns its folder."""
+    """Write poses [start, start + P) atomically as one shard; returns its folder.
+
+    ``arrays`` holds float ``points_m`` (P, N, 3) and ``normals`` (P, N, 3), ``joints_rad``,
+    ``n_voxels``, ``ee_m`` and optionally ``T_world_link``; ``root/dataset.json`` must exist
+    (its bounds quantize the points)."""
     P = len(arrays["joints_rad"])
     for k in FIELDS:
         if k not in arrays:
             raise ValueError(f"shard lacks field {k}")
         if len(arrays[k]) != P:
             raise ValueError(f"shard field {k} has {len(arrays[k])} rows, expected {P}")
+    quant = Quantizer.of(root)
     shards = Path(root) / "shards"
     shards.mkdir(parents=True, exist_ok=True)
     final = shards / shard_name(start, start + P)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=shards))
     try:
-        dtypes = {"joints_rad": np.float64, "points_m": np.float32, "normals": np.float16,
-                  "n_voxels": np.int32, "ee_m": np.float64, "T_world_link": np.float32}
+        dtypes = {"joints_rad": np.float64, "n_voxels": np.int32, "ee_m": np.float64, "T_world_link": np.float32}
         for k, a in arrays.items():
             if a is None:
                 continue
-            with open(tmp / f"{k}.npy", "wb") as f:
-                np.save(f, np.ascontiguousarray(a, dtype=dtypes[k]))
+            if k == "points_m":
+                stem, data = QUANTIZED[k][0], quant.encode_points(a)
+            elif k == "normals":
+                stem, data = QUANTIZED[k][0], quant.encode_normals(a)
+            else:
+                stem, data = k, np.ascontiguousarray(a, dtype=dtypes[k])
+            with open(tmp / f"{stem}.npy", "wb") as f:
+                np.save(f, data)
                 f.flush()
                 os.fsync(f.fileno())
         os.rename(tmp, final)
@@ -233,6 +282,7 @@ class Dataset:
         self._n = n
         self._cache: dict[tuple[int, str], np.ndarray | None] = {}
         self.normalizer = Normalizer.from_dict(self.manifest["normalizer"])
+        self._quant = Quantizer(self.normalizer.bounds_min_m, self.normalizer.bounds_max_m)
         self.robot_spec: RobotSpec = spec_from_record(self.manifest["robot"])
         self._robot: Robot | None = None
         self._split: dict[str, np.ndarray] | None = None
@@ -290,9 +340,11 @@ class Dataset:
 
     # ----- arrays -------------------------------------------------------------------------
     def _array(self, shard: int, field: str) -> np.ndarray | None:
+        """The raw (memory-mapped, possibly quantized) array of one shard."""
         key = (shard, field)
         if key not in self._cache:
-            f = self._shards[shard][2] / f"{field}.npy"
+            stem = QUANTIZED[field][0] if field in QUANTIZED else field
+            f = self._shards[shard][2] / f"{stem}.npy"
             if not f.exists():
                 if field in OPTIONAL_FIELDS:
                     self._cache[key] = None
@@ -324,14 +376,16 @@ class Dataset:
         return Pose(
             index=int(i) % self._n,
             joints_rad=np.array(self._array(k, "joints_rad")[r]),
-            points_m=np.array(self._array(k, "points_m")[r], dtype=np.float64),
-            normals=np.array(self._array(k, "normals")[r], dtype=np.float64),
+            points_m=self._quant.decode_points(self._array(k, "points_m")[r]),
+            normals=self._quant.decode_normals(self._array(k, "normals")[r]),
             ee_m=np.array(self._array(k, "ee_m")[r]),
             T_world_link=None if T is None else np.array(T[r], dtype=np.float64),
         )
 
-    def gather(self, field: str, indices) -> np.ndarray:
-        """Stack ``field`` of the given poses (vectorized per shard): e.g. ``gather("points_m", idx)``."""
+    def gather(self, field: str, indices, dtype=np.float64) -> np.ndarray:
+        """Stack ``field`` of the given poses, vectorized per shard: e.g.
+        ``gather("points_m", idx)`` -> (len(idx), N, 3). Points and normals come decoded as
+        ``dtype``; other fields keep their stored type."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if len(idx) and (idx.min() < 0 or idx.max() >= self._n):
             raise IndexError(f"pose indices out of range for a dataset of {self._n} poses")
@@ -342,14 +396,17 @@ class Dataset:
             if a is None:
                 raise SelfModelError(f"dataset {self.path} has no {field}")
             sel = np.flatnonzero(shard_of == k)
-            rows = idx[sel] - self._starts[k]
-            block = a[rows]
+            block = a[idx[sel] - self._starts[k]]
             if out is None:
                 out = np.empty((len(idx),) + a.shape[1:], dtype=a.dtype)
             out[sel] = block
         if out is None:
             a = self._array(0, field)
             out = np.empty((0,) + a.shape[1:], dtype=a.dtype)
+        if field == "points_m":
+            return self._quant.decode_points(out, dtype)
+        if field == "normals":
+            return self._quant.decode_normals(out, dtype)
         return out
 
     @property
