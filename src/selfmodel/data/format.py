@@ -57,6 +57,8 @@ QUANTIZED = {"points_m": ("points_q", np.uint16), "normals": ("normals_q", np.in
 POINT_LEVELS = 65535
 NORMAL_LEVELS = 127
 OPTIONAL_FIELDS = ("T_world_link",)
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 SPLIT_BLOCK = 20  # every 20 consecutive poses: 18 train, 1 val, 1 test
 SPLIT_COUNTS = {"train": 18, "val": 1, "test": 1}
 
@@ -74,6 +76,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except PermissionError:
         raise SelfModelError(f"cannot write to {path.parent}: permission denied") from None
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give the usual permissions
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -1,0 +1,166 @@
+"""The fast self-model: a union of rigid parts moved by a learned kinematic chain.
+
+Assumptions (what the model knows, and what it does not):
+- it knows that the body is a serial chain of revolute joints, one per entry of the joint
+  vector, in that order, and that each joint carries everything after it;
+- it does NOT know where the joints are, which way their axes point, or any part's shape:
+  the joint axes and points (a twist per joint, as in the product-of-exponentials formula)
+  and one signed-distance network per part are learned from joint angles and observed
+  clouds only.
+
+Part 0 is the static base; part k (1..dof) moves with joints 1..k. At joint angles q
+(radians) part k has pose ``T_k(q) = exp(xi_1 q_1) ... exp(xi_k q_k)`` (its frame is the
+world frame at q = 0), and the body's SDF is the minimum over parts of each part's SDF at
+the point brought back to that part's home frame. Per-pose work (the chain) is done once
+per pose; per-point work is one small MLP per part, batched over parts.
+
+Everything here works in network units (see :class:`selfmodel.normalizer.Normalizer`): the
+point map is isotropic, so rigid motions and distances carry over unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..normalizer import Normalizer
+
+
+@dataclass(frozen=True)
+class FastConfig:
+    """Architecture of the fast model."""
+
+    hidden: int = 64
+    """Width of each part's SDF network."""
+    layers: int = 3
+    """Hidden layers of each part's SDF network."""
+    fourier_bands: int = 6
+    """Octaves of the Fourier features of a part-frame point (frequencies pi * 2^0 .. 2^(L-1))."""
+    part_sharpness: float = 0.0
+    """0: hard minimum over parts (exact union). > 0: soft minimum with this sharpness (in
+    1 / network units); biases distances by up to ln(parts) / sharpness."""
+
+
+def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3)."""
+    x, y, z = axis.unbind(-1)
+    c, s = torch.cos(angle), torch.sin(angle)
+    C = 1 - c
+    return torch.stack(
+        [
+            torch.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
+            torch.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
+            torch.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1),
+        ],
+        -2,
+    )
+
+
+class ChainKinematics(nn.Module):
+    """Learned revolute chain: a unit axis and a point on the axis per joint (home frame)."""
+
+    def __init__(self, dof: int, generator: torch.Generator | None = None):
+        super().__init__()
+        self.dof = dof
+        a = torch.randn(dof, 3, generator=generator)
+        self.axis_raw = nn.Parameter(a / a.norm(dim=-1, keepdim=True))
+        self.point = nn.Parameter(0.05 * torch.randn(dof, 3, generator=generator))
+
+    @property
+    def axis(self) -> torch.Tensor:
+        return self.axis_raw / self.axis_raw.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+    def forward(self, q_rad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Part poses for joint angles (B, dof): rotations (B, K, 3, 3) and translations
+        (B, K, 3) mapping part-frame points to the world, K = dof + 1 (part 0: identity)."""
+        B = q_rad.shape[0]
+        Rj = axis_angle_matrix(self.axis.expand(B, -1, -1), q_rad)  # (B, dof, 3, 3)
+        p = self.point.expand(B, -1, -1)
+        tj = p - (Rj @ p.unsqueeze(-1)).squeeze(-1)  # rotation about the line through p
+        R = [torch.eye(3, dtype=q_rad.dtype, device=q_rad.device).expand(B, 3, 3)]
+        t = [torch.zeros(B, 3, dtype=q_rad.dtype, device=q_rad.device)]
+        for j in range(self.dof):
+            R.append(R[-1] @ Rj[:, j])
+            t.append((R[-2] @ tj[:, j].unsqueeze(-1)).squeeze(-1) + t[-1])
+        return torch.stack(R, 1), torch.stack(t, 1)
+
+
+class PartShapes(nn.Module):
+    """K small SDF networks on Fourier features, evaluated together with batched matmuls."""
+
+    def __init__(self, parts: int, cfg: FastConfig, generator: torch.Generator | None = None):
+        super().__init__()
+        self.parts, self.cfg = parts, cfg
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(cfg.fourier_bands, dtype=torch.float32))
+        d_in = 3 + 6 * cfg.fourier_bands
+        dims = [d_in] + [cfg.hidden] * cfg.layers + [1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+            bound = math.sqrt(6.0 / a) if i < len(dims) - 2 else math.sqrt(1.0 / a)
+            self.weights.append(nn.Parameter((torch.rand(parts, a, b, generator=generator) * 2 - 1) * bound / math.sqrt(2)))
+            self.biases.append(nn.Parameter(torch.zeros(parts, 1, b)))
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        xf = x.unsqueeze(-1) * self.freqs  # (..., 3, L)
+        return torch.cat([x, torch.sin(xf).flatten(-2), torch.cos(xf).flatten(-2)], -1)
+
+    def forward(self, x_part: torch.Tensor) -> torch.Tensor:
+        """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points."""
+        h = self.features(x_part)
+        n = len(self.weights)
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, W)
+            if i < n - 1:
+                h = torch.nn.functional.silu(h)
+        return h.squeeze(-1)
+
+
+class FastSDFNet(nn.Module):
+    """sdf(x, q) in network units: (B, N, 3) points, (B, dof) joints in [-1, 1] -> (B, N)."""
+
+    def __init__(self, normalizer: Normalizer, cfg: FastConfig = FastConfig(), seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.cfg = cfg
+        self.dof = normalizer.dof
+        self.parts = self.dof + 1
+        self.register_buffer("q_lower", torch.tensor(normalizer.q_lower_rad, dtype=torch.float32))
+        self.register_buffer("q_upper", torch.tensor(normalizer.q_upper_rad, dtype=torch.float32))
+        self.chain = ChainKinematics(self.dof, g)
+        self.shapes = PartShapes(self.parts, cfg, g)
+
+    def joints_rad(self, q_net: torch.Tensor) -> torch.Tensor:
+        """The chain turns by true angles: network units back to radians (the normalizer's map)."""
+        return (q_net + 1.0) / 2.0 * (self.q_upper - self.q_lower) + self.q_lower
+
+    def kinematic(self, q_net: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-pose work: part rotations (B, K, 3, 3) and translations (B, K, 3)."""
+        return self.chain(self.joints_rad(q_net))
+
+    def kinematic_features(self, q_net: torch.Tensor) -> torch.Tensor:
+        """(B, K * 12): every part's pose, flattened (rotation rows, then translation)."""
+        R, t = self.kinematic(q_net)
+        return torch.cat([R.flatten(-2), t], -1).flatten(1)
+
+    def part_sdf(self, x_net: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) world points, part poses -> (B, K, N) SDF of every part."""
+        B, N, _ = x_net.shape
+        # x_part = R^T (x - t): (B, K, N, 3)
+        x_part = torch.einsum("bkji,bknj->bkni", R, x_net.unsqueeze(1) - t.unsqueeze(2))
+        x_part = x_part.permute(1, 0, 2, 3).reshape(self.parts, B * N, 3)
+        d = self.shapes(x_part)  # (K, B*N)
+        return d.reshape(self.parts, B, N).permute(1, 0, 2)
+
+    def combine(self, d_parts: torch.Tensor) -> torch.Tensor:
+        k = self.cfg.part_sharpness
+        if k > 0:
+            return -torch.logsumexp(-k * d_parts, dim=1) / k
+        return d_parts.min(dim=1).values
+
+    def forward(self, x_net: torch.Tensor, q_net: torch.Tensor) -> torch.Tensor:
+        R, t = self.kinematic(q_net)
+        return self.combine(self.part_sdf(x_net, R, t))
