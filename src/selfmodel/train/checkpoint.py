@@ -1,0 +1,110 @@
+"""Run folders: self-describing, atomic, pickle-free.
+
+    RUN/
+      run.json               preset, model and training configs, normalizer, robot, dataset
+                             path and fingerprint, split, status (step, seconds, done)
+      weights.safetensors    model weights (the latest checkpoint)
+      optimizer.safetensors  optimizer moments and step counts (for --resume)
+      metrics.jsonl          one JSON object per logged step / validation
+
+Every file is replaced atomically; loading reads tensors with safetensors and JSON, never
+pickle, so opening a run folder cannot execute code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..data.format import atomic_write_json
+from ..errors import SelfModelError
+
+RUN_FORMAT = "selfmodel-run"
+RUN_VERSION = 1
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.exists():
+        raise SelfModelError(f"missing weights file: {path}")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise SelfModelError(f"corrupted or unreadable weights file {path}: {e}") from None
+
+
+def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Adam-like state as flat tensors plus JSON-able scalars."""
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"{pid}.{k}"] = v
+            else:
+                scalars[f"{pid}.{k}"] = v
+    return tensors, {"scalars": scalars, "param_groups": sd["param_groups"]}
+
+
+def restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], info: dict[str, Any]) -> None:
+    state: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    for key, v in info.get("scalars", {}).items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+
+
+def read_run(run_dir: Path) -> dict:
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise SelfModelError(f"run folder not found: {run_dir}")
+    p = run_dir / "run.json"
+    if not p.exists():
+        raise SelfModelError(f"{run_dir} is not a selfmodel run (no run.json)")
+    try:
+        r = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SelfModelError(f"cannot read {p}: {e}") from None
+    if not isinstance(r, dict) or r.get("format") != RUN_FORMAT:
+        raise SelfModelError(f"{p} is not a selfmodel run record")
+    for k in ("preset", "model_config", "normalizer", "robot", "split", "status"):
+        if k not in r:
+            raise SelfModelError(f"{p} lacks the field {k!r}")
+    return r
+
+
+def write_run(run_dir: Path, record: dict) -> None:
+    atomic_write_json(Path(run_dir) / "run.json", record)
+
+
+def append_metrics(run_dir: Path, row: dict) -> None:
+    with open(Path(run_dir) / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")

@@ -1,0 +1,340 @@
+"""Training: `selfmodel train --data DIR --out RUN [--preset fast|paper] [--minutes M] [--resume]`.
+
+Both presets learn only from the dataset's joint angles and observed clouds (points with
+normals); the ground truth stored beside them is never read here.
+
+- ``fast``: :class:`selfmodel.model.fast.FastSDFNet`, regressed (truncated L1, no second
+  derivatives) on signed distances to the observed surface (:mod:`selfmodel.train.samples`),
+  precomputed once per pose.
+- ``paper``: the published network and SIREN SDF loss (:mod:`selfmodel.model.paper`):
+  on-surface points from the cloud with their normals, as many off-surface points uniform in
+  the normalized cube.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from ..data import Dataset
+from ..errors import SelfModelError
+from ..normalizer import Normalizer
+from .checkpoint import (
+    RUN_FORMAT,
+    RUN_VERSION,
+    append_metrics,
+    load_tensors,
+    optimizer_tensors,
+    read_run,
+    restore_optimizer,
+    save_tensors,
+    write_run,
+)
+from .samples import SampleConfig, pose_samples
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train (a preset fills these; flags override them)."""
+
+    preset: Literal["fast", "paper"] = "fast"
+    """Model and loss: 'fast' (ours) or 'paper' (the published network and loss)."""
+    minutes: float = 15.0
+    """Wall-clock budget of the optimization, minutes (sample preparation not counted)."""
+    steps: int | None = None
+    """Stop after this many steps instead (deterministic for a seed); None: the time budget."""
+    lr: float = 2e-3
+    """Peak learning rate (Adam; cosine decay to 5% over the budget)."""
+    poses_per_step: int = 8
+    """Poses in a batch."""
+    points_per_pose: int = 2048
+    """Training points per pose in a batch."""
+    truncation_m: float = 0.03
+    """fast: distances are compared clipped to +-this (far away only the sign matters)."""
+    bf16: bool = True
+    """fast: bfloat16 autocast for the part networks (AMX on recent CPUs)."""
+    seed: int = 0
+    """Seed of the initialization, the batches and the training samples."""
+    val_poses: int = 8
+    """Validation poses evaluated at every validation."""
+    val_every_s: float = 60.0
+    """Seconds between validations (and metric rows)."""
+    checkpoint_every_s: float = 60.0
+    """Seconds between checkpoints: a kill loses at most this much."""
+    threads: int = 0
+    """torch CPU threads (0: all cores)."""
+    device: str = "cpu"
+    """'cpu' or 'cuda' (when present)."""
+    samples: SampleConfig = field(default_factory=SampleConfig)
+    """fast: where training points are drawn."""
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "fast": TrainConfig(),
+    "paper": TrainConfig(preset="paper", lr=5e-5, poses_per_step=32, points_per_pose=4800, bf16=False),
+}
+
+
+# ----------------------------------------------------------------------------------------
+def dataset_fingerprint(ds: Dataset) -> dict:
+    import hashlib
+
+    h = hashlib.sha256((ds.path / "dataset.json").read_bytes()).hexdigest()
+    return {"manifest_sha256": h, "poses": len(ds), "robot": ds.robot_spec.name, "dof": ds.dof}
+
+
+def _device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SelfModelError("--device cuda was asked for but no CUDA device is available")
+    try:
+        return torch.device(name)
+    except RuntimeError as e:
+        raise SelfModelError(f"unknown device {name!r}: {e}") from None
+
+
+class _FastData:
+    """Training points and targets of every train pose, in network units, computed once."""
+
+    def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer, cfg: SampleConfig, seed: int, progress: bool):
+        from tqdm import tqdm
+
+        S = cfg.surface + cfg.near + cfg.uniform
+        self.x = np.empty((len(idx), S, 3), np.float32)
+        self.t = np.empty((len(idx), S), np.float32)
+        self.q = norm.joints_to_net(ds.joints_rad[idx]).astype(np.float32)
+        lo, hi = ds.bounds_m
+        chunk = 64
+        bar = tqdm(total=len(idx), desc="targets", unit="pose", disable=not progress, file=sys.stderr, mininterval=0.5)
+        for s in range(0, len(idx), chunk):
+            sel = idx[s : s + chunk]
+            P = ds.gather("points_m", sel)
+            N = ds.gather("normals", sel)
+            for k, i in enumerate(sel):
+                rng = np.random.default_rng(np.random.SeedSequence([seed, 7, int(i)]))
+                x, t = pose_samples(P[k], N[k], lo, hi, cfg, rng)
+                self.x[s + k] = norm.points_to_net(x)
+                self.t[s + k] = norm.distance_to_net(t)
+            bar.update(len(sel))
+        bar.close()
+
+    def batch(self, rng: np.random.Generator, B: int, M: int):
+        p = rng.integers(0, len(self.x), B)
+        j = rng.integers(0, self.x.shape[1], (B, M))
+        return (torch.from_numpy(self.x[p[:, None], j]), torch.from_numpy(self.t[p[:, None], j]),
+                torch.from_numpy(self.q[p]))
+
+
+class _PaperData:
+    """On-surface points with normals from the clouds; off-surface points are drawn per step."""
+
+    def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer):
+        self.ds, self.idx, self.norm = ds, idx, norm
+        self.q = norm.joints_to_net(ds.joints_rad[idx]).astype(np.float32)
+
+    def batch(self, rng: np.random.Generator, B: int, M: int):
+        p = np.sort(rng.integers(0, len(self.idx), B))
+        P = self.ds.gather("points_m", self.idx[p], dtype=np.float32)
+        N = self.ds.gather("normals", self.idx[p], dtype=np.float32)
+        j = rng.integers(0, P.shape[1], (B, M))
+        x_on = self.norm.points_to_net(np.take_along_axis(P, j[..., None], 1))
+        n_on = np.take_along_axis(N, j[..., None], 1)
+        x_off = rng.uniform(-1, 1, (B, M, 3)).astype(np.float32)
+        return (torch.from_numpy(x_on.astype(np.float32)), torch.from_numpy(n_on), torch.from_numpy(x_off),
+                torch.from_numpy(self.q[p]))
+
+
+# ----------------------------------------------------------------------------------------
+def train(
+    data: str | Path,
+    out: str | Path,
+    cfg: TrainConfig = PRESETS["fast"],
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Train a self-model on a dataset into the run folder ``out``; returns ``out``."""
+    from tqdm import tqdm
+
+    from ..model.registry import build_model, model_config_for
+
+    ds = Dataset(data)
+    out = Path(out)
+    dev = _device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    norm = ds.normalizer
+    split = {k: v.tolist() for k, v in ds.split.items()}
+    if not split["train"]:
+        raise SelfModelError(f"dataset {ds.path} has no training poses")
+    record = {
+        "format": RUN_FORMAT,
+        "version": RUN_VERSION,
+        "preset": cfg.preset,
+        "model_config": model_config_for(cfg.preset),
+        "train_config": json.loads(json.dumps(asdict(cfg))),
+        "normalizer": norm.to_dict(),
+        "robot": ds.manifest["robot"],
+        "joint_names": list(ds.joint_names),
+        "dataset": {"path": str(ds.path.resolve()), **dataset_fingerprint(ds)},
+        "split": split,
+        "status": {"step": 0, "seconds": 0.0, "done": False},
+    }
+    if out.exists() and (out / "run.json").exists():
+        if resume:
+            old = read_run(out)
+            for k in ("preset", "model_config", "normalizer", "dataset", "split"):
+                if old.get(k) != record[k] and not (k == "dataset" and old[k].get("manifest_sha256") == record[k]["manifest_sha256"]):
+                    raise SelfModelError(f"cannot resume {out}: it was trained with a different {k}")
+            record["status"] = old["status"]
+        elif not overwrite:
+            raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
+        else:
+            for f in ("run.json", "weights.safetensors", "optimizer.safetensors", "metrics.jsonl"):
+                (out / f).unlink(missing_ok=True)
+    elif out.exists() and any(out.iterdir()):
+        raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
+    elif resume:
+        raise SelfModelError(f"nothing to resume: {out} holds no run")
+    else:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SelfModelError(f"cannot create run folder {out}: {e.strerror or e}") from None
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
+    if resume and (out / "weights.safetensors").exists():
+        model.load_state_dict(load_tensors(out / "weights.safetensors"))
+        info = json.loads((out / "optimizer.json").read_text())
+        restore_optimizer(opt, load_tensors(out / "optimizer.safetensors"), info)
+    write_run(out, record)
+
+    train_idx = np.asarray(split["train"])
+    val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
+    t_prep = time.perf_counter()
+    if cfg.preset == "fast":
+        data_tr = _FastData(ds, train_idx, norm, cfg.samples, cfg.seed, progress)
+        data_va = _FastData(ds, val_idx, norm, cfg.samples, cfg.seed + 1, False)
+    else:
+        data_tr = _PaperData(ds, train_idx, norm)
+        data_va = _PaperData(ds, val_idx, norm)
+    prep_s = time.perf_counter() - t_prep
+
+    budget_s = cfg.minutes * 60.0
+    total_steps = cfg.steps
+    bar = tqdm(total=total_steps if total_steps else int(budget_s), initial=step if total_steps else int(spent),
+               unit="step" if total_steps else "s", desc=f"train {cfg.preset}", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+    last_ckpt = last_val = time.perf_counter()
+    t_start, spent0, step0 = time.perf_counter(), spent, step
+    loss_ema = None
+
+    def save():
+        save_tensors(out / "weights.safetensors", model.state_dict())
+        ot, info = optimizer_tensors(opt)
+        save_tensors(out / "optimizer.safetensors", ot)
+        from ..data.format import atomic_write_json
+
+        atomic_write_json(out / "optimizer.json", info)
+        record["status"] = {"step": step, "seconds": spent, "done": False, "prep_seconds": prep_s}
+        write_run(out, record)
+
+    try:
+        while True:
+            spent = spent0 + (time.perf_counter() - t_start)
+            if total_steps is not None and step >= total_steps:
+                break
+            if total_steps is None and spent >= budget_s:
+                break
+            frac = step / total_steps if total_steps else spent / budget_s
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+            rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11, step]))
+            loss = _step(model, opt, data_tr, rng, cfg, norm, dev)
+            step += 1
+            loss_ema = loss if loss_ema is None else 0.98 * loss_ema + 0.02 * loss
+            now = time.perf_counter()
+            if total_steps:
+                bar.update(1)
+            else:
+                bar.n = int(min(spent, budget_s))
+                bar.refresh() if step % 20 == 0 else None
+            if step % 20 == 0:
+                rate = (step - step0) / max(now - t_start, 1e-9)
+                bar.set_postfix(loss=f"{loss_ema:.4g}", steps_s=f"{rate:.1f}", refresh=False)
+            if now - last_val >= cfg.val_every_s:
+                v = validate(model, data_va, cfg, norm, dev)
+                append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v})
+                last_val = now
+            if now - last_ckpt >= cfg.checkpoint_every_s:
+                save()
+                last_ckpt = now
+    finally:
+        bar.close()
+    spent = spent0 + (time.perf_counter() - t_start)
+    v = validate(model, data_va, cfg, norm, dev)
+    append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
+    save()
+    record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s}
+    write_run(out, record)
+    return out
+
+
+def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer):
+    tau = norm.distance_to_net(cfg.truncation_m)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and x.device.type == "cpu"):
+        pred = model(x, q).float()
+    return (pred.clamp(-tau, tau) - t.clamp(-tau, tau)).abs().mean()
+
+
+def _step(model, opt, data, rng, cfg: TrainConfig, norm: Normalizer, dev) -> float:
+    model.train()
+    if cfg.preset == "fast":
+        x, t, q = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
+        loss = _fast_loss(model, x, t, q, cfg, norm)
+    else:
+        from ..model.paper import paper_sdf_loss
+
+        x_on, n_on, x_off, q = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
+        loss, _ = paper_sdf_loss(model, x_on, n_on, q, x_off)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.detach())
+
+
+def validate(model, data, cfg: TrainConfig, norm: Normalizer, dev) -> dict:
+    """Error against the observed surface on validation poses (metres): the mean |SDF| at
+    observed points, and for 'fast' the mean |error| of the targets within 1 cm."""
+    model.eval()
+    rng = np.random.default_rng(0)
+    out = {}
+    with torch.no_grad():
+        if cfg.preset == "fast":
+            x, t, q = (a.to(dev) for a in data.batch(rng, len(data.x), 4096))
+            pred = model(x, q)
+            surf = t == 0
+            near = (t.abs() < norm.distance_to_net(0.01)) & ~surf
+            out["val_surface_abs_m"] = float(norm.distance_to_world(pred[surf].abs().mean()))
+            out["val_near_err_m"] = float(norm.distance_to_world((pred - t)[near].abs().mean()))
+        else:
+            x_on, _, _, q = (a.to(dev) for a in data.batch(rng, len(data.q), 4096))
+            out["val_surface_abs_m"] = float(norm.distance_to_world(model(x_on, q).abs().mean()))
+    return out
+
+
+def preset_config(name: str, **overrides) -> TrainConfig:
+    if name not in PRESETS:
+        raise SelfModelError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
