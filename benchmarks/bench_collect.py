@@ -41,7 +41,7 @@ def _rate(robot, rig, out: Path, n: int, workers: int) -> float:
     from selfmodel.data.collect_job import collect_dataset
 
     t = time.perf_counter()
-    collect_dataset(out, robot, n, rig=rig, workers=workers, overwrite=out.exists(), progress=False)
+    collect_dataset(out, robot, n, rig=rig, workers=workers, overwrite=out.exists(), progress=False, shard_size=25)
     return n / (time.perf_counter() - t)
 
 

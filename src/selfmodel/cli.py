@@ -35,7 +35,7 @@ class Robots:
     ee_link: str | None = None
     """End-effector link, for a robot given by URDF path."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .robots import BUILTIN_NAMES, load_robot
 
         if self.action == "list":
@@ -96,7 +96,7 @@ class Collect:
     quiet: bool = False
     """No progress bar."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .data.collect_job import collect_dataset, rig_for
         from .robots import load_robot
 
@@ -144,7 +144,7 @@ class Ingest:
     quiet: bool = False
     """No progress bar."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .data.ingest import ingest_dataset
         from .robots import load_robot
 
@@ -172,7 +172,7 @@ class Info:
     json: bool = False
     """Print JSON instead of text."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .data import Dataset
 
         s = Dataset(self.data).summary()
@@ -195,7 +195,7 @@ class ExportPly:
     overwrite: bool = False
     """Replace an existing file."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .data import Dataset
 
         if self.out.exists() and not self.overwrite:
@@ -206,6 +206,128 @@ class ExportPly:
         except IndexError as e:
             raise SelfModelError(str(e)) from None
         print(f"wrote {path} ({ds.points_per_pose} points with normals)")
+
+
+def _parse_joints(text: str, dof: int, what: str):
+    import numpy as np
+
+    try:
+        q = np.array([float(x) for x in text.replace(",", " ").split()], dtype=np.float64)
+    except ValueError:
+        raise SelfModelError(f"{what} must be {dof} numbers (radians), e.g. '0.1,0.2,...'; got {text!r}") from None
+    if len(q) != dof:
+        raise SelfModelError(f"{what} needs {dof} joint values (radians); got {len(q)}")
+    if not np.all(np.isfinite(q)):
+        raise SelfModelError(f"{what} contains NaN or infinity")
+    return q
+
+
+@dataclass(frozen=True)
+class Train:
+    """Train a self-model sdf(x, q) from a dataset's joint angles and observed clouds."""
+
+    data: Path
+    """Dataset folder."""
+    out: Path
+    """Run folder (weights, config, normalizer, split, metrics)."""
+    preset: Literal["fast", "paper"] = "fast"
+    """'fast' (ours, for CPUs) or 'paper' (the published network and loss)."""
+    minutes: float | None = None
+    """Training budget in minutes (default: the preset's, 15)."""
+    steps: int | None = None
+    """Stop after this many steps instead of a time budget (deterministic for a seed)."""
+    seed: int | None = None
+    """Seed (default 0)."""
+    resume: bool = False
+    """Continue a killed or finished run (up to the new budget)."""
+    overwrite: bool = False
+    """Replace an existing run at --out."""
+    device: str | None = None
+    """'cpu' (default) or 'cuda'."""
+    quiet: bool = False
+    """No progress bar."""
+
+    def execute(self) -> None:
+        from .train import preset_config, train
+
+        if self.minutes is not None and not self.minutes > 0:
+            raise SelfModelError(f"--minutes must be positive; got {self.minutes}")
+        if self.steps is not None and self.steps < 1:
+            raise SelfModelError(f"--steps must be at least 1; got {self.steps}")
+        cfg = preset_config(self.preset, minutes=self.minutes, steps=self.steps, seed=self.seed, device=self.device)
+        out = train(self.data, self.out, cfg, resume=self.resume, overwrite=self.overwrite, progress=not self.quiet)
+        from .train.checkpoint import read_run
+
+        st = read_run(out)["status"]
+        print(f"trained {self.preset} for {st['step']} steps ({st['seconds'] / 60:.1f} min) -> {out}")
+
+
+@dataclass(frozen=True)
+class Eval:
+    """Evaluate a run on held-out poses: Chamfer-L1 to the true mesh and to the observed cloud,
+    nearest-neighbour and random baselines, SDF error vs the exact oracle, IoU, mesh time."""
+
+    run: Path
+    """Run folder."""
+    data: Path | None = None
+    """Dataset (default: the one the run was trained on)."""
+    split: Literal["test", "val", "train"] = "test"
+    """Which poses."""
+    poses: int | None = None
+    """Only the first N poses of the split."""
+    resolution: int = 256
+    """Marching-cubes resolution along the longest side of the bounds."""
+    quiet: bool = False
+    """No progress bar."""
+
+    def execute(self) -> None:
+        from .query.evaluate import EvalConfig, evaluate, markdown_table
+
+        res = evaluate(self.run, self.data, EvalConfig(split=self.split, poses=self.poses, resolution=self.resolution),
+                       progress=not self.quiet)
+        print(markdown_table(res))
+        print(f"wrote {self.run / 'eval.json'} and {self.run / 'eval.md'}")
+
+
+@dataclass(frozen=True)
+class Interpolate:
+    """Write belief meshes along a straight path in joint space."""
+
+    run: Path
+    """Run folder."""
+    from_: Annotated[str, tyro.conf.arg(name="from")]
+    """Start joints, radians, comma-separated."""
+    to: str
+    """End joints, radians, comma-separated."""
+    steps: int = 5
+    """Number of meshes (>= 2), both ends included."""
+    out: Path = Path("interpolation")
+    """Output folder for step_XX.ply."""
+    resolution: int = 192
+    """Marching-cubes resolution."""
+
+    def execute(self) -> None:
+        import numpy as np
+
+        from .query.learned import LearnedSelfModel
+        from .query.meshing import model_mesh
+
+        model = LearnedSelfModel.load(self.run)
+        q0 = _parse_joints(self.from_, model.dof, "--from")
+        q1 = _parse_joints(self.to, model.dof, "--to")
+        if self.steps < 2:
+            raise SelfModelError(f"--steps must be at least 2; got {self.steps}")
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SelfModelError(f"cannot create {self.out}: {e.strerror or e}") from None
+        for k, a in enumerate(np.linspace(0.0, 1.0, self.steps)):
+            path = self.out / f"step_{k:02d}.ply"
+            if path.exists():
+                raise SelfModelError(f"output file exists: {path}")
+            mesh = model_mesh(model, (1 - a) * q0 + a * q1, self.resolution)
+            mesh.export(path)
+            print(f"wrote {path} ({len(mesh.faces)} triangles)")
 
 
 @dataclass(frozen=True)
@@ -219,7 +341,7 @@ class Demo:
     workers: int = 2
     """Parallel worker processes."""
 
-    def run(self) -> None:
+    def execute(self) -> None:
         from .data.collect_job import collect_dataset, rig_for
         from .robots import load_robot
 
@@ -250,6 +372,9 @@ COMMANDS = Union[
     Annotated[Ingest, tyro.conf.subcommand("ingest")],
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[ExportPly, tyro.conf.subcommand("export-ply")],
+    Annotated[Train, tyro.conf.subcommand("train")],
+    Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Interpolate, tyro.conf.subcommand("interpolate")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
 
@@ -257,7 +382,7 @@ COMMANDS = Union[
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(COMMANDS, args=argv, prog="selfmodel", description="Full-body visual self-models of robots.")
     try:
-        args.run()
+        args.execute()
     except SelfModelError as e:
         print(f"selfmodel: error: {e}", file=sys.stderr)
         return e.exit_code

@@ -89,7 +89,12 @@ class ChainKinematics(nn.Module):
 
 
 class PartShapes(nn.Module):
-    """K small SDF networks on Fourier features, evaluated together with batched matmuls."""
+    """K small SDF networks on Fourier features, evaluated together with batched matmuls.
+
+    Each part's SDF is bounded by a learned ball: ``d_k(x) = max(mlp_k(x), |x - c_k| - r_k)``,
+    so a part can never put surface outside its ball (no stray surfaces in free space, where
+    few training points fall), and points far from a part cost it nothing to be right about.
+    """
 
     def __init__(self, parts: int, cfg: FastConfig, generator: torch.Generator | None = None):
         super().__init__()
@@ -103,20 +108,30 @@ class PartShapes(nn.Module):
             bound = math.sqrt(6.0 / a) if i < len(dims) - 2 else math.sqrt(1.0 / a)
             self.weights.append(nn.Parameter((torch.rand(parts, a, b, generator=generator) * 2 - 1) * bound / math.sqrt(2)))
             self.biases.append(nn.Parameter(torch.zeros(parts, 1, b)))
+        self.bound_center = nn.Parameter(torch.zeros(parts, 1, 3))
+        self.bound_log_radius = nn.Parameter(torch.full((parts, 1), math.log(0.8)))
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        xf = x.unsqueeze(-1) * self.freqs  # (..., 3, L)
-        return torch.cat([x, torch.sin(xf).flatten(-2), torch.cos(xf).flatten(-2)], -1)
+        """[x, sin(pi 2^l x), cos(pi 2^l x)] for l < L, by the double-angle recurrence (two
+        transcendental calls per coordinate instead of 2L)."""
+        s, c = torch.sin(math.pi * x), torch.cos(math.pi * x)
+        sins, coss = [s], [c]
+        for _ in range(self.cfg.fourier_bands - 1):
+            s, c = 2 * s * c, 1 - 2 * s * s
+            sins.append(s)
+            coss.append(c)
+        return torch.cat([x, *sins, *coss], -1)
 
     def forward(self, x_part: torch.Tensor) -> torch.Tensor:
         """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points."""
         h = self.features(x_part)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, W)
+            h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
             if i < n - 1:
                 h = torch.nn.functional.silu(h)
-        return h.squeeze(-1)
+        ball = (x_part - self.bound_center).norm(dim=-1) - self.bound_log_radius.exp()
+        return torch.maximum(h.squeeze(-1).float(), ball)
 
 
 class FastSDFNet(nn.Module):

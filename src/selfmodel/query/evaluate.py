@@ -1,0 +1,182 @@
+"""Evaluation of a trained self-model on held-out poses: `selfmodel eval --run RUN`.
+
+For each pose of the split: the belief mesh (coarse-to-fine marching cubes) and its
+Chamfer-L1 (Occupancy Networks: mean of accuracy, predicted -> target, and completeness,
+target -> predicted, over surface samples) against (a) the observed cloud, as the paper did,
+and (b) the true posed mesh; the same for the nearest-neighbour baseline (the observed cloud
+of the training pose with the closest joint angles) and the random baseline (a random
+training pose's cloud); the SDF error against the exact oracle at points within 1 cm of the
+true surface and at 1-5 cm; occupancy IoU over uniform points; time per mesh.
+
+``RUN/eval.json`` keys: ``split``, ``poses`` (indices), ``config``, ``per_pose`` (a list of
+rows with the metrics below), and ``summary``: for every metric ``{"mean", "std", "median"}``.
+Metrics (metres unless named otherwise): ``chamfer_true``, ``chamfer_obs``,
+``nn_chamfer_true``, ``nn_chamfer_obs``, ``random_chamfer_true``, ``random_chamfer_obs``,
+``sdf_mae_near`` (|d| < 1 cm), ``sdf_mae_mid`` (1-5 cm), ``iou`` (0-1), ``mesh_seconds``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data import Dataset
+from ..data.format import atomic_write_json, atomic_write_bytes
+from ..errors import SelfModelError
+from .learned import LearnedSelfModel
+from .meshing import model_mesh
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate and how finely."""
+
+    split: str = "test"
+    """'test', 'val' or 'train'."""
+    poses: int | None = None
+    """Evaluate only the first N poses of the split (None: all)."""
+    resolution: int = 256
+    """Marching-cubes samples along the longest side of the bounds."""
+    chamfer_samples: int = 100_000
+    """Surface samples per mesh for Chamfer-L1."""
+    sdf_samples: int = 20_000
+    """Points near the true surface for the SDF error."""
+    iou_samples: int = 100_000
+    """Uniform points in the bounds for occupancy IoU."""
+    seed: int = 0
+    """Seed of the samples and of the random baseline."""
+
+
+def chamfer_l1(pred_pts: np.ndarray, target_pts: np.ndarray) -> tuple[float, float, float]:
+    """(Chamfer-L1, accuracy, completeness) between two point samples, metres."""
+    from scipy.spatial import cKDTree
+
+    acc = float(cKDTree(target_pts).query(pred_pts, workers=-1)[0].mean())
+    comp = float(cKDTree(pred_pts).query(target_pts, workers=-1)[0].mean())
+    return (acc + comp) / 2.0, acc, comp
+
+
+def check_compatible(model: LearnedSelfModel, ds: Dataset) -> None:
+    rec_robot = model.record.get("robot", {})
+    if rec_robot.get("name") != ds.robot_spec.name or tuple(model.joint_names) != tuple(ds.joint_names):
+        raise SelfModelError(
+            f"this model was trained for robot {rec_robot.get('name')!r} ({', '.join(model.joint_names)}); "
+            f"the dataset {ds.path} is of {ds.robot_spec.name!r} ({', '.join(ds.joint_names)})"
+        )
+    if model.normalizer.to_dict() != ds.normalizer.to_dict():
+        raise SelfModelError(f"the dataset {ds.path} has other scene bounds or joint limits than this model")
+
+
+def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfig = EvalConfig(), progress: bool = True) -> dict:
+    import trimesh
+    from tqdm import tqdm
+
+    from .oracle import OracleSelfModel
+
+    run_dir = Path(run_dir)
+    model = LearnedSelfModel.load(run_dir)
+    ds = Dataset(data or model.record["dataset"]["path"])
+    check_compatible(model, ds)
+    if cfg.split not in ("train", "val", "test"):
+        raise SelfModelError(f"unknown split {cfg.split!r}; use train, val or test")
+    split = model.record["split"]
+    idx = np.asarray(split[cfg.split], dtype=np.int64)
+    idx = idx[idx < len(ds)]
+    if cfg.poses is not None:
+        idx = idx[: cfg.poses]
+    if len(idx) == 0:
+        raise SelfModelError(f"the {cfg.split} split of {ds.path} is empty")
+    train_idx = np.asarray(split["train"], dtype=np.int64)
+    q_train = ds.joints_rad[train_idx]
+    robot = ds.robot
+    oracle = OracleSelfModel(robot)
+    lo, hi = ds.bounds_m
+    rng = np.random.default_rng(cfg.seed)
+    rows = []
+    for i in tqdm(idx, desc="eval", unit="pose", disable=not progress, file=sys.stderr):
+        pose = ds[int(i)]
+        q = pose.joints_rad
+        t0 = time.perf_counter()
+        mesh = model_mesh(model, q, cfg.resolution)
+        t_mesh = time.perf_counter() - t0
+        true = robot.posed_mesh(q)
+        s = int(rng.integers(1 << 31))
+        pred_s = np.asarray(trimesh.sample.sample_surface(mesh, cfg.chamfer_samples, seed=s)[0])
+        true_s, tri = trimesh.sample.sample_surface(true, cfg.chamfer_samples, seed=s + 1)
+        true_s = np.asarray(true_s)
+        obs = pose.points_m
+        nn = int(train_idx[np.argmin(np.linalg.norm(q_train - q, axis=1))])
+        rnd = int(train_idx[rng.integers(len(train_idx))])
+        nn_pts, rnd_pts = ds[nn].points_m, ds[rnd].points_m
+        row = {"pose": int(i), "mesh_seconds": t_mesh, "nn_pose": nn, "random_pose": rnd}
+        row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred_s, true_s)
+        row["chamfer_obs"] = chamfer_l1(pred_s, obs)[0]
+        row["nn_chamfer_true"] = chamfer_l1(nn_pts, true_s)[0]
+        row["nn_chamfer_obs"] = chamfer_l1(nn_pts, obs)[0]
+        row["random_chamfer_true"] = chamfer_l1(rnd_pts, true_s)[0]
+        row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
+        # SDF error against the exact oracle near the true surface
+        k = rng.integers(0, len(true_s), cfg.sdf_samples)
+        offs = rng.uniform(-0.05, 0.05, cfg.sdf_samples)
+        p = true_s[k] + np.asarray(true.face_normals[tri[k]]) * offs[:, None]
+        p = np.clip(p, lo, hi)
+        with torch.no_grad():
+            d_true = np.asarray(oracle.sdf(p, q))
+            d_model = np.asarray(model.sdf(p, q))
+        err = np.abs(d_model - d_true)
+        near, mid = np.abs(d_true) < 0.01, (np.abs(d_true) >= 0.01) & (np.abs(d_true) < 0.05)
+        row["sdf_mae_near"] = float(err[near].mean()) if near.any() else float("nan")
+        row["sdf_mae_mid"] = float(err[mid].mean()) if mid.any() else float("nan")
+        u = rng.uniform(lo, hi, (cfg.iou_samples, 3))
+        with torch.no_grad():
+            occ_t = np.asarray(oracle.sdf(u, q)) <= 0
+            occ_m = np.asarray(model.sdf(u, q)) <= 0
+        union = np.logical_or(occ_t, occ_m).sum()
+        row["iou"] = float(np.logical_and(occ_t, occ_m).sum() / union) if union else float("nan")
+        rows.append(row)
+    metrics = [k for k in rows[0] if k not in ("pose", "nn_pose", "random_pose")]
+    summary = {
+        m: {
+            "mean": float(np.nanmean([r[m] for r in rows])),
+            "std": float(np.nanstd([r[m] for r in rows])),
+            "median": float(np.nanmedian([r[m] for r in rows])),
+        }
+        for m in metrics
+    }
+    result = {"run": str(run_dir), "dataset": str(ds.path), "split": cfg.split, "poses": idx.tolist(),
+              "config": asdict(cfg), "per_pose": rows, "summary": summary,
+              "preset": model.preset, "train_status": model.record.get("status")}
+    atomic_write_json(run_dir / "eval.json", result)
+    atomic_write_bytes(run_dir / "eval.md", markdown_table(result).encode())
+    return result
+
+
+def markdown_table(result: dict) -> str:
+    s = result["summary"]
+
+    def mm(k):
+        return f"{s[k]['mean'] * 1e3:.2f} +- {s[k]['std'] * 1e3:.2f}"
+
+    lines = [
+        f"Evaluation of `{result['run']}` ({result['preset']}) on {len(result['poses'])} {result['split']} poses",
+        "",
+        "| Method | Chamfer-L1 to true mesh (mm) | Chamfer-L1 to observed cloud (mm) |",
+        "|---|---|---|",
+        f"| Self-model | {mm('chamfer_true')} | {mm('chamfer_obs')} |",
+        f"| Nearest neighbour (closest training joints) | {mm('nn_chamfer_true')} | {mm('nn_chamfer_obs')} |",
+        f"| Random training pose | {mm('random_chamfer_true')} | {mm('random_chamfer_obs')} |",
+        "",
+        f"SDF error vs the exact oracle: {mm('sdf_mae_near')} mm within 1 cm of the surface, "
+        f"{mm('sdf_mae_mid')} mm at 1-5 cm. Occupancy IoU {s['iou']['mean']:.3f}. "
+        f"Mesh time {s['mesh_seconds']['mean']:.2f} s per pose.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+__all__ = ["EvalConfig", "chamfer_l1", "evaluate", "markdown_table"]
