@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import shutil
+import signal
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -219,6 +220,7 @@ def collect_dataset(
     todo = missing_ranges(list_shards(out), poses, shard_size)
     done_before = poses - sum(e - s for s, e in todo)
     bar = _progress(poses, done_before, progress)
+    previous_term = _raise_on_sigterm()
     try:
         if workers == 1 or len(todo) <= 1:
             sim = Simulator(robot, rig, bounds, seed)
@@ -252,9 +254,25 @@ def collect_dataset(
         raise Interrupted(f"interrupted: {have} of {poses} poses are saved in {out}; continue with --resume") from None
     finally:
         bar.close()
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
     n = covered(out)
     atomic_write_json(out / "split.json", make_split(n, seed))
     return Dataset(out)
+
+
+def _raise_on_sigterm():
+    """Turn SIGTERM into KeyboardInterrupt (so worker processes are stopped and temporary
+    files removed, as on Ctrl-C). Returns the previous handler, or None off the main thread."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def covered(out: Path) -> int:

@@ -42,6 +42,13 @@ class FastConfig:
     part_sharpness: float = 0.0
     """0: hard minimum over parts (exact union). > 0: soft minimum with this sharpness (in
     1 / network units); biases distances by up to ln(parts) / sharpness."""
+    kinematics: str = "mlp"
+    """'mlp': each part's pose is a small network of (sin q, cos q) (any rigid-link robot);
+    'chain': a learned serial chain of revolute joints (twists), one per joint."""
+    parts: int = 0
+    """Rigid parts (0: dof + 1)."""
+    kin_hidden: int = 128
+    """Width of the pose network ('mlp')."""
 
 
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -86,6 +93,38 @@ class ChainKinematics(nn.Module):
             R.append(R[-1] @ Rj[:, j])
             t.append((R[-2] @ tj[:, j].unsqueeze(-1)).squeeze(-1) + t[-1])
         return torch.stack(R, 1), torch.stack(t, 1)
+
+
+def rotation_6d(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) from two 3-vectors by Gram-Schmidt (columns e1, e2, e3)."""
+    e1 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    b = b - (e1 * b).sum(-1, keepdim=True) * e1
+    e2 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return torch.stack([e1, e2, torch.cross(e1, e2, dim=-1)], -1)
+
+
+class PoseMLP(nn.Module):
+    """Part poses as a function of the joints: (sin q, cos q) -> per part a rotation (6-D
+    representation) and a translation, starting at the identity. Part 0 is held fixed."""
+
+    def __init__(self, dof: int, parts: int, hidden: int, generator: torch.Generator | None = None):
+        super().__init__()
+        self.parts = parts
+        self.net = nn.Sequential(nn.Linear(2 * dof, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+                                 nn.Linear(hidden, (parts - 1) * 9))
+        with torch.no_grad():
+            self.net[-1].weight.mul_(0.01)
+            self.net[-1].bias.zero_()
+        self.register_buffer("identity6", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+
+    def forward(self, q_rad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B = q_rad.shape[0]
+        out = self.net(torch.cat([torch.sin(q_rad), torch.cos(q_rad)], -1)).view(B, self.parts - 1, 9)
+        r6 = out[..., :6] + self.identity6
+        R = rotation_6d(r6[..., :3], r6[..., 3:])
+        R = torch.cat([torch.eye(3, dtype=R.dtype, device=R.device).expand(B, 1, 3, 3), R], 1)
+        t = torch.cat([out.new_zeros(B, 1, 3), out[..., 6:]], 1)
+        return R, t
 
 
 class PartShapes(nn.Module):
@@ -142,10 +181,18 @@ class FastSDFNet(nn.Module):
         g = torch.Generator().manual_seed(seed)
         self.cfg = cfg
         self.dof = normalizer.dof
-        self.parts = self.dof + 1
+        self.parts = cfg.parts or self.dof + 1
         self.register_buffer("q_lower", torch.tensor(normalizer.q_lower_rad, dtype=torch.float32))
         self.register_buffer("q_upper", torch.tensor(normalizer.q_upper_rad, dtype=torch.float32))
-        self.chain = ChainKinematics(self.dof, g)
+        if cfg.kinematics == "chain":
+            if self.parts != self.dof + 1:
+                raise ValueError("the 'chain' kinematics has one part per joint plus the base")
+            self.chain = ChainKinematics(self.dof, g)
+        elif cfg.kinematics == "mlp":
+            torch.manual_seed(seed)
+            self.chain = PoseMLP(self.dof, self.parts, cfg.kin_hidden, g)
+        else:
+            raise ValueError(f"unknown kinematics {cfg.kinematics!r}")
         self.shapes = PartShapes(self.parts, cfg, g)
 
     def joints_rad(self, q_net: torch.Tensor) -> torch.Tensor:

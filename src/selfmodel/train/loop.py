@@ -58,7 +58,8 @@ class TrainConfig:
     points_per_pose: int = 2048
     """Training points per pose in a batch."""
     truncation_m: float = 0.03
-    """fast: distances are compared clipped to +-this (far away only the sign matters)."""
+    """fast: targets farther than this from the surface only ask the prediction to be at least
+    this far, on the right side (a hinge); nearer ones are regressed (L1)."""
     bf16: bool = True
     """fast: bfloat16 autocast for the part networks (AMX on recent CPUs)."""
     seed: int = 0
@@ -295,7 +296,11 @@ def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer):
     tau = norm.distance_to_net(cfg.truncation_m)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and x.device.type == "cpu"):
         pred = model(x, q).float()
-    return (pred.clamp(-tau, tau) - t.clamp(-tau, tau)).abs().mean()
+    far = t.abs() >= tau
+    # near the surface: L1 to the target; far away: only "at least tau, on the right side"
+    near_loss = (pred - t).abs()
+    far_loss = torch.relu(tau - pred * torch.sign(t))
+    return torch.where(far, far_loss, near_loss).mean()
 
 
 def _step(model, opt, data, rng, cfg: TrainConfig, norm: Normalizer, dev) -> float:

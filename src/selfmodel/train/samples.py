@@ -26,7 +26,7 @@ class SampleConfig:
     """Points near the cloud per pose."""
     near_sigma_m: tuple[float, ...] = (0.002, 0.01, 0.03)
     """Standard deviations of the signed offsets along the normal (equal shares)."""
-    uniform: int = 512
+    uniform: int = 1536
     """Points uniform in the scene bounds per pose."""
     plane_radius_m: float = 0.004
     """Within this distance of the nearest observed point, use the point-to-plane distance."""
