@@ -9,11 +9,14 @@ from selfmodel.query.learned import LearnedSelfModel
 from selfmodel.query.meshing import mesh_from_sdf, model_mesh
 
 
-def test_gradients_flow_to_points_and_joints(box_arm_run):
+def test_gradients_flow_to_points_and_joints(box_arm_run, box_arm_dataset):
+    from selfmodel.data import Dataset
+
     m = LearnedSelfModel.load(box_arm_run)
-    # points beside the moving arm (at q = 0.3 it points along (cos 0.3, sin 0.3, 0))
-    p = torch.tensor([[0.27, 0.08, 0.24], [0.25, 0.12, 0.17]], requires_grad=True)
-    q = torch.tensor([0.3], requires_grad=True)
+    pose = Dataset(box_arm_dataset)[0]
+    on_arm = pose.points_m[pose.points_m[:, 2] > 0.14][:50]  # the base box ends at z = 0.1
+    p = torch.tensor(on_arm, dtype=torch.float32, requires_grad=True)
+    q = torch.tensor(pose.joints_rad, dtype=torch.float32, requires_grad=True)
     d = m.sdf(p, q)
     gp, gq = torch.autograd.grad(d.sum(), [p, q])
     assert torch.all(gp.abs().sum(-1) > 0) and gq.abs().sum() > 0

@@ -31,7 +31,7 @@ def test_fast_training_lowers_the_loss_and_gets_the_sign_right(box_arm_dataset, 
     q = np.array([0.7])
     # inside the base box, inside the arm box (rotated with the joint), and well outside
     c, s = np.cos(0.7), np.sin(0.7)
-    inside = np.array([[0.0, 0.0, 0.05], [0.2 * c, 0.2 * s, 0.17]])
+    inside = np.array([[0.0, 0.0, 0.05], [0.2 * c, 0.2 * s, 0.19]])  # 5 cm and 2 cm deep
     outside = np.array([[0.0, 0.0, 0.6], [-0.35, 0.35, 0.3], [0.3, -0.3, 0.05]])
     d_in, d_out = m.sdf(inside, q), m.sdf(outside, q)
     assert np.all(d_in < 0), d_in

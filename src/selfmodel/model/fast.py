@@ -105,26 +105,25 @@ def rotation_6d(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 class PoseMLP(nn.Module):
     """Part poses as a function of the joints: (sin q, cos q) -> per part a rotation (6-D
-    representation) and a translation, starting at the identity. Part 0 is held fixed."""
+    representation) and a translation. Every part, the base's included, gets its pose from
+    the network, initialized so that each part already moves with the joints: a part that
+    starts static would absorb the swept volume of moving links (a degenerate "fan")."""
 
-    def __init__(self, dof: int, parts: int, hidden: int, generator: torch.Generator | None = None):
+    def __init__(self, dof: int, parts: int, hidden: int, generator: torch.Generator | None = None, init_scale: float = 0.3):
         super().__init__()
         self.parts = parts
         self.net = nn.Sequential(nn.Linear(2 * dof, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
-                                 nn.Linear(hidden, (parts - 1) * 9))
+                                 nn.Linear(hidden, parts * 9))
         with torch.no_grad():
-            self.net[-1].weight.mul_(0.01)
+            self.net[-1].weight.mul_(init_scale)
             self.net[-1].bias.zero_()
         self.register_buffer("identity6", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
 
     def forward(self, q_rad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B = q_rad.shape[0]
-        out = self.net(torch.cat([torch.sin(q_rad), torch.cos(q_rad)], -1)).view(B, self.parts - 1, 9)
+        out = self.net(torch.cat([torch.sin(q_rad), torch.cos(q_rad)], -1)).view(B, self.parts, 9)
         r6 = out[..., :6] + self.identity6
-        R = rotation_6d(r6[..., :3], r6[..., 3:])
-        R = torch.cat([torch.eye(3, dtype=R.dtype, device=R.device).expand(B, 1, 3, 3), R], 1)
-        t = torch.cat([out.new_zeros(B, 1, 3), out[..., 6:]], 1)
-        return R, t
+        return rotation_6d(r6[..., :3], r6[..., 3:]), out[..., 6:]
 
 
 class PartShapes(nn.Module):

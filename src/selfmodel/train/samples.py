@@ -24,7 +24,7 @@ class SampleConfig:
     """Cloud points per pose (target 0)."""
     near: int = 2048
     """Points near the cloud per pose."""
-    near_sigma_m: tuple[float, ...] = (0.002, 0.01, 0.03)
+    near_sigma_m: tuple[float, ...] = (0.002, 0.01, 0.03, 0.06)
     """Standard deviations of the signed offsets along the normal (equal shares)."""
     uniform: int = 1536
     """Points uniform in the scene bounds per pose."""
