@@ -332,28 +332,46 @@ class Interpolate:
 
 @dataclass(frozen=True)
 class Demo:
-    """The tour on the built-in arm: collect a small dataset and summarize it."""
+    """The tour on the built-in arm: collect a dataset, train the fast self-model for a few
+    minutes, evaluate it on held-out poses against the baselines, and print the summary."""
 
     out: Path = Path("runs/demo")
-    """Demo folder (reused if it exists)."""
-    poses: int = 300
+    """Demo folder (reused: finished steps are not repeated)."""
+    poses: int = 1000
     """Poses to collect."""
     workers: int = 2
-    """Parallel worker processes."""
+    """Parallel worker processes for the collection."""
+    minutes: float = 4.0
+    """Training budget of the fast model, minutes."""
+    eval_poses: int = 5
+    """Test poses to evaluate."""
 
     def execute(self) -> None:
         from .data.collect_job import collect_dataset, rig_for
+        from .query.evaluate import EvalConfig, evaluate, markdown_table
         from .robots import load_robot
+        from .train import preset_config, train
+        from .train.checkpoint import read_run
 
         robot = load_robot("wx200")
         data = self.out / "data"
-        print(f"[demo] collecting {self.poses} poses of wx200 with the paper's five-camera rig into {data}")
+        print(f"[demo 1/3] collecting {self.poses} poses of wx200 with the paper's five-camera rig into {data}")
         resume = (data / "dataset.json").exists()
         ds = collect_dataset(data, robot, self.poses, rig=rig_for(robot), workers=self.workers, resume=resume)
         _print_summary(ds.summary())
-        ply = self.out / "pose0.ply"
-        ds.export_ply(0, ply)
-        print(f"[demo] pose 0 as a point cloud with normals: {ply}")
+        ds.export_ply(0, self.out / "pose0.ply")
+        run = self.out / "run-fast"
+        cfg = preset_config("fast", minutes=self.minutes)
+        done = (run / "run.json").exists() and read_run(run)["status"].get("done")
+        if done:
+            print(f"[demo 2/3] reusing the trained model in {run}")
+        else:
+            print(f"[demo 2/3] training the fast self-model for {self.minutes:g} min (joint angles + clouds only)")
+            train(data, run, cfg, resume=(run / "run.json").exists())
+        print(f"[demo 3/3] evaluating on {self.eval_poses} test poses (belief meshes vs the true robot and the baselines)")
+        res = evaluate(run, data, EvalConfig(poses=self.eval_poses))
+        print(markdown_table(res))
+        print(f"[demo] done: dataset {data}, run {run} (eval.json, eval.md), pose 0 cloud {self.out / 'pose0.ply'}")
 
 
 def _print_summary(s: dict) -> None:

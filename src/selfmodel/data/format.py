@@ -227,26 +227,33 @@ def make_split(n: int, seed: int) -> dict[str, list[int]]:
 # ----------------------------------------------------------------------------------------
 # the manifest
 # ----------------------------------------------------------------------------------------
-def read_manifest(root: Path) -> dict:
-    root = Path(root)
-    if not root.exists():
-        raise SelfModelError(f"dataset not found: {root}")
-    if not root.is_dir():
-        raise SelfModelError(f"dataset path is not a folder: {root}")
-    mpath = root / "dataset.json"
-    if not mpath.exists():
-        raise SelfModelError(f"{root} is not a selfmodel dataset (no dataset.json)")
+def read_json_record(folder: Path, filename: str, fmt: str, what: str, required: tuple[str, ...]) -> dict:
+    """Read ``folder/filename``, a JSON object whose ``format`` is ``fmt`` and which holds the
+    ``required`` keys; every problem is one clear :class:`SelfModelError` line."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise SelfModelError(f"{what} not found: {folder}")
+    if not folder.is_dir():
+        raise SelfModelError(f"{what} path is not a folder: {folder}")
+    path = folder / filename
+    if not path.exists():
+        raise SelfModelError(f"{folder} is not a selfmodel {what} (no {filename})")
     try:
-        m = json.loads(mpath.read_text())
+        rec = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SelfModelError(f"cannot read {mpath}: {e}") from None
-    if not isinstance(m, dict) or m.get("format") != FORMAT:
-        raise SelfModelError(f"{mpath} is not a selfmodel dataset manifest")
+        raise SelfModelError(f"cannot read {path}: {e}") from None
+    if not isinstance(rec, dict) or rec.get("format") != fmt:
+        raise SelfModelError(f"{path} is not a selfmodel {what} record")
+    for k in required:
+        if k not in rec:
+            raise SelfModelError(f"{path} lacks the field {k!r}")
+    return rec
+
+
+def read_manifest(root: Path) -> dict:
+    m = read_json_record(root, "dataset.json", FORMAT, "dataset", ("robot", "normalizer", "link_names", "points_per_pose", "seed"))
     if m.get("version") != VERSION:
-        raise SelfModelError(f"{mpath} has format version {m.get('version')}; this selfmodel reads version {VERSION}")
-    for k in ("robot", "normalizer", "link_names", "points_per_pose", "seed"):
-        if k not in m:
-            raise SelfModelError(f"{mpath} lacks the field {k!r}")
+        raise SelfModelError(f"{Path(root) / 'dataset.json'} has format version {m.get('version')}; this selfmodel reads version {VERSION}")
     return m
 
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from ..data.format import atomic_write_json
+from ..data.format import atomic_write_json, read_json_record
 from ..errors import SelfModelError
 
 RUN_FORMAT = "selfmodel-run"
@@ -83,22 +83,7 @@ def restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tenso
 
 
 def read_run(run_dir: Path) -> dict:
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise SelfModelError(f"run folder not found: {run_dir}")
-    p = run_dir / "run.json"
-    if not p.exists():
-        raise SelfModelError(f"{run_dir} is not a selfmodel run (no run.json)")
-    try:
-        r = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SelfModelError(f"cannot read {p}: {e}") from None
-    if not isinstance(r, dict) or r.get("format") != RUN_FORMAT:
-        raise SelfModelError(f"{p} is not a selfmodel run record")
-    for k in ("preset", "model_config", "normalizer", "robot", "split", "status"):
-        if k not in r:
-            raise SelfModelError(f"{p} lacks the field {k!r}")
-    return r
+    return read_json_record(run_dir, "run.json", RUN_FORMAT, "run", ("preset", "model_config", "normalizer", "robot", "split", "status"))
 
 
 def write_run(run_dir: Path, record: dict) -> None:

@@ -57,7 +57,7 @@ class TrainConfig:
     """Poses in a batch."""
     points_per_pose: int = 2048
     """Training points per pose in a batch."""
-    truncation_m: float = 0.03
+    truncation_m: float = 0.08
     """fast: targets farther than this from the surface only ask the prediction to be at least
     this far, on the right side (a hinge); nearer ones are regressed (L1)."""
     bf16: bool = True
