@@ -37,7 +37,7 @@ def run(quick: bool, work: Path) -> dict:
     if not (data / "dataset.json").exists():
         raise SystemExit(f"bench_learn needs the dataset of bench_collect at {data}: run the collect stage first")
     minutes = 2.0 if quick else 15.0
-    n_eval = 5 if quick else 25
+    n_eval = 5 if quick else 10
     res: dict = {"dataset": str(data), "minutes": minutes, "eval_poses": n_eval, "presets": {}}
     for preset in ("fast", "paper"):
         out = work / f"learn-{preset}"

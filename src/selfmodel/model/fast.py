@@ -129,25 +129,27 @@ class PoseMLP(nn.Module):
 class PartShapes(nn.Module):
     """K small SDF networks on Fourier features, evaluated together with batched matmuls.
 
-    Each part's SDF is bounded by a learned ball: ``d_k(x) = max(mlp_k(x), |x - c_k| - r_k)``,
-    so a part can never put surface outside its ball (no stray surfaces in free space, where
-    few training points fall), and points far from a part cost it nothing to be right about.
+    Each part is a ball plus a learned residual: ``d_k(x) = |x - c_k| - r_k + mlp_k(x)``. At
+    the start (residual ~ 0) the union of the balls is already a signed distance, so every
+    point of space is outside the parts it is far from (no part claims all of space), and
+    the residual networks only have to learn the shapes near the body. The centres are set
+    from the first observation (:meth:`FastSDFNet.init_from_observation`).
     """
 
     def __init__(self, parts: int, cfg: FastConfig, generator: torch.Generator | None = None):
         super().__init__()
         self.parts, self.cfg = parts, cfg
-        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(cfg.fourier_bands, dtype=torch.float32))
         d_in = 3 + 6 * cfg.fourier_bands
         dims = [d_in] + [cfg.hidden] * cfg.layers + [1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-            bound = math.sqrt(6.0 / a) if i < len(dims) - 2 else math.sqrt(1.0 / a)
-            self.weights.append(nn.Parameter((torch.rand(parts, a, b, generator=generator) * 2 - 1) * bound / math.sqrt(2)))
+            last = i == len(dims) - 2
+            bound = math.sqrt(6.0 / a) / math.sqrt(2) * (0.01 if last else 1.0)
+            self.weights.append(nn.Parameter((torch.rand(parts, a, b, generator=generator) * 2 - 1) * bound))
             self.biases.append(nn.Parameter(torch.zeros(parts, 1, b)))
-        self.bound_center = nn.Parameter(torch.zeros(parts, 1, 3))
-        self.bound_log_radius = nn.Parameter(torch.full((parts, 1), math.log(0.8)))
+        self.bound_center = nn.Parameter(0.3 * torch.randn(parts, 1, 3, generator=generator))
+        self.bound_log_radius = nn.Parameter(torch.full((parts, 1), math.log(0.1)))
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """[x, sin(pi 2^l x), cos(pi 2^l x)] for l < L, by the double-angle recurrence (two
@@ -169,7 +171,7 @@ class PartShapes(nn.Module):
             if i < n - 1:
                 h = torch.nn.functional.silu(h)
         ball = (x_part - self.bound_center).norm(dim=-1) - self.bound_log_radius.exp()
-        return torch.maximum(h.squeeze(-1).float(), ball)
+        return ball + h.squeeze(-1).float()
 
 
 class FastSDFNet(nn.Module):
@@ -225,3 +227,17 @@ class FastSDFNet(nn.Module):
     def forward(self, x_net: torch.Tensor, q_net: torch.Tensor) -> torch.Tensor:
         R, t = self.kinematic(q_net)
         return self.combine(self.part_sdf(x_net, R, t))
+
+    @torch.no_grad()
+    def init_from_observation(self, cloud_net: torch.Tensor, q_net: torch.Tensor) -> None:
+        """Spread the parts' balls over one observed cloud (N, 3) at joints (dof,): centres at
+        farthest-point samples of the cloud, brought into each part's frame."""
+        idx = [0]
+        d = (cloud_net - cloud_net[0]).norm(dim=-1)
+        for _ in range(self.parts - 1):
+            idx.append(int(d.argmax()))
+            d = torch.minimum(d, (cloud_net - cloud_net[idx[-1]]).norm(dim=-1))
+        c_world = cloud_net[idx]  # (K, 3)
+        R, t = self.kinematic(q_net[None])
+        c_part = torch.einsum("kji,kj->ki", R[0], c_world - t[0])
+        self.shapes.bound_center.copy_(c_part[:, None, :])

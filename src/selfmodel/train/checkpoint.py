@@ -4,7 +4,9 @@
       run.json               preset, model and training configs, normalizer, robot, dataset
                              path and fingerprint, split, status (step, seconds, done)
       weights.safetensors    model weights (the latest checkpoint)
-      optimizer.safetensors  optimizer moments and step counts (for --resume)
+      checkpoint.safetensors model weights, optimizer moments, and in its metadata the step,
+                             the seconds spent and the optimizer's settings: one file, so a
+                             kill at any moment leaves a consistent resume point
       metrics.jsonl          one JSON object per logged step / validation
 
 Every file is replaced atomically; loading reads tensors with safetensors and JSON, never
@@ -26,6 +28,7 @@ from ..errors import SelfModelError
 
 RUN_FORMAT = "selfmodel-run"
 RUN_VERSION = 1
+CHECKPOINT = "checkpoint.safetensors"
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
@@ -56,6 +59,17 @@ def load_tensors(path: Path) -> dict[str, torch.Tensor]:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise SelfModelError(f"corrupted or unreadable weights file {path}: {e}") from None
+
+
+def load_tensors_with_metadata(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise SelfModelError(f"corrupted or unreadable checkpoint {path}: {e}") from None
 
 
 def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

@@ -31,7 +31,8 @@ from .checkpoint import (
     RUN_FORMAT,
     RUN_VERSION,
     append_metrics,
-    load_tensors,
+    CHECKPOINT,
+    load_tensors_with_metadata,
     optimizer_tensors,
     read_run,
     restore_optimizer,
@@ -57,7 +58,7 @@ class TrainConfig:
     """Poses in a batch."""
     points_per_pose: int = 2048
     """Training points per pose in a batch."""
-    truncation_m: float = 0.08
+    truncation_m: float = 0.05
     """fast: targets farther than this from the surface only ask the prediction to be at least
     this far, on the right side (a hinge); nearer ones are regressed (L1)."""
     bf16: bool = True
@@ -199,7 +200,7 @@ def train(
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
         else:
-            for f in ("run.json", "weights.safetensors", "optimizer.safetensors", "metrics.jsonl"):
+            for f in ("run.json", "weights.safetensors", CHECKPOINT, "metrics.jsonl", "eval.json", "eval.md"):
                 (out / f).unlink(missing_ok=True)
     elif out.exists() and any(out.iterdir()):
         raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
@@ -215,10 +216,21 @@ def train(
     model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
-    if resume and (out / "weights.safetensors").exists():
-        model.load_state_dict(load_tensors(out / "weights.safetensors"))
-        info = json.loads((out / "optimizer.json").read_text())
-        restore_optimizer(opt, load_tensors(out / "optimizer.safetensors"), info)
+    if resume and (out / CHECKPOINT).exists():
+        tensors, meta = load_tensors_with_metadata(out / CHECKPOINT)
+        try:
+            model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+            restore_optimizer(opt, {k[6:]: v for k, v in tensors.items() if k.startswith("optim.")},
+                              json.loads(meta["optimizer"]))
+            step, spent = int(meta["step"]), float(meta["seconds"])
+        except (KeyError, ValueError, RuntimeError) as e:
+            raise SelfModelError(f"cannot resume {out}: its checkpoint is damaged ({str(e).splitlines()[0]})") from None
+    elif cfg.preset == "fast":
+        first = int(split["train"][0])
+        model.init_from_observation(
+            torch.as_tensor(norm.points_to_net(ds[first].points_m), dtype=torch.float32, device=dev),
+            torch.as_tensor(norm.joints_to_net(ds[first].joints_rad), dtype=torch.float32, device=dev),
+        )
     write_run(out, record)
 
     train_idx = np.asarray(split["train"])
@@ -242,12 +254,13 @@ def train(
     loss_ema = None
 
     def save():
-        save_tensors(out / "weights.safetensors", model.state_dict())
+        # one file holds everything a resume needs, so a kill at any moment leaves a
+        # consistent checkpoint; weights.safetensors is the model alone, for users
         ot, info = optimizer_tensors(opt)
-        save_tensors(out / "optimizer.safetensors", ot)
-        from ..data.format import atomic_write_json
-
-        atomic_write_json(out / "optimizer.json", info)
+        state = model.state_dict()
+        tensors = {**{f"model.{k}": v for k, v in state.items()}, **{f"optim.{k}": v for k, v in ot.items()}}
+        save_tensors(out / CHECKPOINT, tensors, {"step": str(step), "seconds": repr(spent), "optimizer": json.dumps(info)})
+        save_tensors(out / "weights.safetensors", state)
         record["status"] = {"step": step, "seconds": spent, "done": False, "prep_seconds": prep_s}
         write_run(out, record)
 
