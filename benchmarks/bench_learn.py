@@ -23,43 +23,108 @@ def _query_rate(model, n: int = 200_000, repeats: int = 3) -> float:
     return n * repeats / (time.perf_counter() - t)
 
 
-def _curve(run: Path) -> list[dict]:
-    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
-    return [{"minutes": r["seconds"] / 60, "val_surface_abs_mm": r["val_surface_abs_m"] * 1e3} for r in rows]
-
-
-def run(quick: bool, work: Path) -> dict:
-    from selfmodel.query.evaluate import EvalConfig, evaluate
-    from selfmodel.query.learned import LearnedSelfModel
+def _train_one(data: str, out: str, preset: str, minutes: float, snapshot_s: float) -> None:
     from selfmodel.train import preset_config, train
 
-    data = work / ("wx200-1k" if quick else "wx200-10k")
-    if not (data / "dataset.json").exists():
-        raise SystemExit(f"bench_learn needs the dataset of bench_collect at {data}: run the collect stage first")
-    minutes = 2.0 if quick else 15.0
-    n_eval = 5 if quick else 10
-    res: dict = {"dataset": str(data), "minutes": minutes, "eval_poses": n_eval, "presets": {}}
-    for preset in ("fast", "paper"):
-        out = work / f"learn-{preset}"
-        t = time.perf_counter()
-        train(data, out, preset_config(preset, minutes=minutes), overwrite=out.exists(), progress=True)
-        wall = time.perf_counter() - t
+    cfg = preset_config(preset, minutes=minutes, threads=1, snapshot_every_s=snapshot_s)
+    train(data, out, cfg, overwrite=Path(out).exists(), progress=False)
+
+
+def _snapshot_curve(run: Path, data: Path, poses: int) -> list[dict]:
+    """Chamfer-L1 to the true mesh of every weight snapshot, on the first test poses."""
+    import trimesh
+
+    from selfmodel.data import Dataset
+    from selfmodel.query.evaluate import chamfer_l1
+    from selfmodel.query.learned import LearnedSelfModel
+    from selfmodel.query.meshing import model_mesh
+    from selfmodel.train.checkpoint import load_tensors
+    from selfmodel.errors import SelfModelError
+
+    ds = Dataset(data)
+    model = LearnedSelfModel.load(run)
+    test = [int(i) for i in model.record["split"]["test"][:poses]]
+    rows = []
+    for snap in sorted((run / "snapshots").glob("weights-*s.safetensors")):
+        model.net.load_state_dict(load_tensors(snap))
+        vals = []
+        for i in test:
+            q = ds[i].joints_rad
+            true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), 30_000, seed=1)[0])
+            try:
+                mesh = model_mesh(model, q, 128)
+                pred = np.asarray(trimesh.sample.sample_surface(mesh, 30_000, seed=2)[0])
+                vals.append(chamfer_l1(pred, true)[0])
+            except SelfModelError:  # no surface yet
+                vals.append(float("nan"))
+        rows.append({"minutes": int(snap.stem.split("-")[1][:-1]) / 60, "chamfer_true_mm": float(np.nanmean(vals)) * 1e3})
+    return rows
+
+
+def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: float, tag: str) -> dict:
+    """Train fast and paper side by side (two processes, one thread each), then evaluate."""
+    import multiprocessing as mp
+
+    from selfmodel.query.evaluate import EvalConfig, evaluate
+    from selfmodel.query.learned import LearnedSelfModel
+
+    outs = {p: work / f"learn-{tag}{p}" for p in ("fast", "paper")}
+    ctx = mp.get_context("spawn")
+    t = time.perf_counter()
+    procs = [ctx.Process(target=_train_one, args=(str(data), str(outs[p]), p, minutes, snapshot_s)) for p in outs]
+    for pr in procs:
+        pr.start()
+    for pr in procs:
+        pr.join()
+        if pr.exitcode != 0:
+            raise SystemExit(f"training failed (exit {pr.exitcode})")
+    wall = time.perf_counter() - t
+    res = {"dataset": str(data), "minutes": minutes, "eval_poses": n_eval, "train_wall_s": wall, "presets": {}}
+    for preset, out in outs.items():
         ev = evaluate(out, data, EvalConfig(poses=n_eval), progress=True)
         model = LearnedSelfModel.load(out)
-        n_params = sum(p.numel() for p in model.net.parameters())
         res["presets"][preset] = {
             "summary": ev["summary"],
             "train_status": json.loads((out / "run.json").read_text())["status"],
-            "train_wall_s": wall,
-            "params": n_params,
+            "chain_init_s": json.loads((out / "run.json").read_text()).get("chain_init", {}).get("seconds"),
+            "params": sum(p.numel() for p in model.net.parameters()),
             "weights_bytes": (out / "weights.safetensors").stat().st_size,
             "queries_per_s": _query_rate(model),
-            "curve": _curve(out),
+            "curve": _snapshot_curve(out, data, 3),
         }
     return res
 
 
-def render(r: dict) -> str:
+def run(quick: bool, work: Path) -> dict:
+    data = work / ("wx200-1k" if quick else "wx200-10k")
+    if not (data / "dataset.json").exists():
+        raise SystemExit(f"bench_learn needs the dataset of bench_collect at {data}: run the collect stage first")
+    minutes = 2.0 if quick else 15.0
+    return _robot(work, data, minutes, 5 if quick else 10, 30.0 if quick else 180.0, "")
+
+
+KUKA_MINUTES = 8.0
+"""Training budget on kuka_iiwa (shorter than the wx200's 15 min, to keep `make bench` within about
+two hours on 2 cores)."""
+
+
+def run_kuka(quick: bool, work: Path) -> dict:
+    """The same on kuka_iiwa (7 DoF), on a dataset collected here."""
+    from selfmodel.data.collect_job import collect_dataset, rig_for
+    from selfmodel.robots import load_robot
+
+    kuka = load_robot("kuka_iiwa")
+    kdata = work / ("kuka-300" if quick else "kuka-2k")
+    t = time.perf_counter()
+    collect_dataset(kdata, kuka, 300 if quick else 2000, rig=rig_for(kuka), workers=2,
+                    resume=(kdata / "dataset.json").exists(), progress=True)
+    kuka.close()
+    res = _robot(work, kdata, 2.0 if quick else KUKA_MINUTES, 3, 30.0 if quick else 120.0, "kuka-")
+    res["collect_s"] = time.perf_counter() - t
+    return res
+
+
+def _render_robot(name: str, r: dict) -> list[str]:
     P = r["presets"]
     f, p = P["fast"]["summary"], P["paper"]["summary"]
 
@@ -67,31 +132,44 @@ def render(r: dict) -> str:
         return f"{s[k]['mean'] * 1e3:.1f} +- {s[k]['std'] * 1e3:.1f}"
 
     ratio = p["chamfer_true"]["mean"] / f["chamfer_true"]["mean"]
+    fs, ps = P["fast"]["train_status"], P["paper"]["train_status"]
     lines = [
-        f"## Learn (wx200, {Path(r['dataset']).name}, {r['minutes']:g} min of training each, {r['eval_poses']} test poses)\n",
+        f"### {name} ({Path(r['dataset']).name}, {r['minutes']:g} min of training each, side by side on one core each, "
+        f"{r['eval_poses']} test poses)\n",
         "| Figure | fast | paper replica | Paper / target |",
         "|---|---|---|---|",
-        f"| Chamfer-L1 to the true mesh (mm) | {mm(f, 'chamfer_true')} | {mm(p, 'chamfer_true')} | fast <= 3 mm; paper/fast >= 5 (measured ratio {ratio:.2f}) |",
+        f"| Chamfer-L1 to the true mesh (mm) | {mm(f, 'chamfer_true')} | {mm(p, 'chamfer_true')} | fast <= 3 mm; paper/fast >= 5 (measured ratio {ratio:.1f}) |",
         f"| Chamfer-L1 to the observed cloud (mm) | {mm(f, 'chamfer_obs')} | {mm(p, 'chamfer_obs')} | paper: about 1% of the workspace (real robot) |",
-        f"| Nearest-neighbour baseline, to the true mesh (mm) | {mm(f, 'nn_chamfer_true')} | (same poses) | — |",
-        f"| Random baseline, to the true mesh (mm) | {mm(f, 'random_chamfer_true')} | (same poses) | — |",
-        f"| SDF error vs oracle, within 1 cm (mm) | {mm(f, 'sdf_mae_near')} | {mm(p, 'sdf_mae_near')} | — |",
-        f"| SDF error vs oracle, 1-5 cm (mm) | {mm(f, 'sdf_mae_mid')} | {mm(p, 'sdf_mae_mid')} | — |",
-        f"| Occupancy IoU | {f['iou']['mean']:.3f} | {p['iou']['mean']:.3f} | — |",
-        f"| Belief mesh time per pose (s, 256^3-equivalent) | {f['mesh_seconds']['mean']:.2f} | {p['mesh_seconds']['mean']:.2f} | <= 1 s (target); paper: 2.4 s for the test set on a GPU |",
-        f"| SDF queries per second | {P['fast']['queries_per_s'] / 1e6:.2f} M | {P['paper']['queries_per_s'] / 1e6:.3f} M | >= 1 M for fast (target) |",
+        f"| Nearest-neighbour baseline, to the true mesh (mm) | {mm(f, 'nn_chamfer_true')} | (same poses) | paper's baseline |",
+        f"| Random baseline, to the true mesh (mm) | {mm(f, 'random_chamfer_true')} | (same poses) | paper's baseline |",
+        f"| SDF error vs oracle, within 1 cm (mm) | {mm(f, 'sdf_mae_near')} | {mm(p, 'sdf_mae_near')} | oracle: 0 |",
+        f"| SDF error vs oracle, 1-5 cm (mm) | {mm(f, 'sdf_mae_mid')} | {mm(p, 'sdf_mae_mid')} | oracle: 0 |",
+        f"| Occupancy IoU | {f['iou']['mean']:.3f} | {p['iou']['mean']:.3f} | oracle: 1 |",
+        f"| Belief mesh time per pose (s, 256^3-equivalent) | {f['mesh_seconds']['mean']:.2f} | {p['mesh_seconds']['mean']:.2f} | <= 1 s (target) |",
+        f"| SDF queries per second (one pose, 200k uniform points) | {P['fast']['queries_per_s'] / 1e6:.2f} M | {P['paper']['queries_per_s'] / 1e6:.3f} M | >= 1 M for fast (target) |",
         f"| Parameters / weights file | {P['fast']['params']:,} / {P['fast']['weights_bytes'] / 1e6:.2f} MB | {P['paper']['params']:,} / {P['paper']['weights_bytes'] / 1e6:.2f} MB | paper: 1.1 MB; <= 1.1 MB (target) |",
-        f"| Training steps in the budget | {P['fast']['train_status']['step']:,} | {P['paper']['train_status']['step']:,} | paper: 2,000 epochs, about a day on a GPU |",
+        f"| Training steps in the budget | {fs['step']:,} | {ps['step']:,} | paper: 2,000 epochs, about a day on a GPU |",
+        f"| Preparation before the budget (s) | {fs.get('prep_seconds', 0):.0f} (targets + chain estimate {P['fast'].get('chain_init_s') or 0:.0f}) | {ps.get('prep_seconds', 0):.0f} | — |",
         "",
-        "Learning curve (mean |SDF| at observed validation points, mm):",
+        "Learning curve: Chamfer-L1 to the true mesh (mm) of weight snapshots, first 3 test poses, 128^3 meshes:",
         "",
         "| minutes | " + " | ".join(f"{c['minutes']:.1f}" for c in P["fast"]["curve"]) + " |",
         "|---|" + "---|" * len(P["fast"]["curve"]),
-        "| fast | " + " | ".join(f"{c['val_surface_abs_mm']:.2f}" for c in P["fast"]["curve"]) + " |",
-        "",
-        "| minutes | " + " | ".join(f"{c['minutes']:.1f}" for c in P["paper"]["curve"]) + " |",
-        "|---|" + "---|" * len(P["paper"]["curve"]),
-        "| paper | " + " | ".join(f"{c['val_surface_abs_mm']:.2f}" for c in P["paper"]["curve"]) + " |",
+        "| fast | " + " | ".join(f"{c['chamfer_true_mm']:.1f}" for c in P["fast"]["curve"]) + " |",
+        "| paper | " + " | ".join(f"{c['chamfer_true_mm']:.1f}" for c in P["paper"]["curve"]) + " |",
         "",
     ]
+    return lines
+
+
+def render(r: dict) -> str:
+    lines = ["## Learn\n",
+             "Both presets train on the same data for the same wall-clock budget, at the same time, one CPU core each.",
+             "The fast model's budget excludes computing its training targets and its kinematic-chain estimate "
+             "(reported beside it).\n"]
+    lines += _render_robot("wx200 (4 DoF)", r)
     return "\n".join(lines)
+
+
+def render_kuka(r: dict) -> str:
+    return "\n".join(_render_robot("kuka_iiwa (7 DoF): how it scales with DoF", r))

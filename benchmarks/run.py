@@ -23,7 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-STAGES = ["collect", "learn"]
+STAGES = ["collect", "learn", "learn_kuka", "plan", "damage"]
 
 
 def machine() -> dict:

@@ -95,11 +95,17 @@ class Collect:
     """Poses per shard file (the unit of atomic writes and of resume)."""
     quiet: bool = False
     """No progress bar."""
+    damage: str = "intact"
+    """Observe the robot after a damage: 'intact', 'stuck:JOINT:DEG' (a broken motor, e.g. stuck:elbow:90) or
+    'stick:LENGTH_M:RADIUS_M[:DX,DY,DZ]' (a stick on the end effector, e.g. stick:0.15:0.01). The joints recorded are
+    the commanded ones; the scene bounds stay the intact robot's."""
 
     def execute(self) -> None:
+        from .collect.damage import Damage
         from .data.collect_job import collect_dataset, rig_for
         from .robots import load_robot
 
+        damage = Damage.parse(self.damage)
         robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
         rig = rig_for(robot, self.rig, self.noise, self.points)
         ds = collect_dataset(
@@ -113,6 +119,7 @@ class Collect:
             overwrite=self.overwrite,
             shard_size=self.shard_size,
             progress=not self.quiet,
+            damage=damage,
         )
         _print_summary(ds.summary())
 
@@ -332,8 +339,9 @@ class Interpolate:
 
 @dataclass(frozen=True)
 class Demo:
-    """The tour on the built-in arm: collect a dataset, train the fast self-model for a few
-    minutes, evaluate it on held-out poses against the baselines, and print the summary."""
+    """The tour on the built-in arm, end to end: collect a dataset, train the fast self-model,
+    evaluate it against the true geometry and the baselines, train its end-effector head, run
+    the three planning tasks, diagnose one damage case, and write report.html."""
 
     out: Path = Path("runs/demo")
     """Demo folder (reused: finished steps are not repeated)."""
@@ -341,37 +349,74 @@ class Demo:
     """Poses to collect."""
     workers: int = 2
     """Parallel worker processes for the collection."""
-    minutes: float = 4.0
+    minutes: float = 5.0
     """Training budget of the fast model, minutes."""
     eval_poses: int = 5
     """Test poses to evaluate."""
+    tasks: int = 10
+    """Planning tasks of each kind (the benchmark runs 100)."""
+    damage: str = "stuck:elbow:90"
+    """The damage case to diagnose ('stuck:JOINT:DEG' or 'stick:LENGTH:RADIUS')."""
+    quick: bool = False
+    """A first look in about 3 minutes: 300 poses, 1 minute of training, 3 tasks of each kind,
+    lower accuracy (labelled so in the report)."""
 
     def execute(self) -> None:
+        from .cli_tasks import EEHead, Task
+        from .collect.damage import Damage
+        from .damage.diagnose import diagnose
+        from .damage.experiment import _slug, collect_case
         from .data.collect_job import collect_dataset, rig_for
+        from .data.format import atomic_write_json
         from .query.evaluate import EvalConfig, evaluate, markdown_table
+        from .query.learned import LearnedSelfModel
         from .robots import load_robot
         from .train import preset_config, train
         from .train.checkpoint import read_run
+        from .viz.report import write_report
 
+        poses, minutes, n_tasks, n_eval = self.poses, self.minutes, self.tasks, self.eval_poses
+        if self.quick:
+            poses, minutes, n_tasks, n_eval = min(poses, 300), 1.0, 3, 2
         robot = load_robot("wx200")
         data = self.out / "data"
-        print(f"[demo 1/3] collecting {self.poses} poses of wx200 with the paper's five-camera rig into {data}")
+        print(f"[demo 1/6] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
         resume = (data / "dataset.json").exists()
-        ds = collect_dataset(data, robot, self.poses, rig=rig_for(robot), workers=self.workers, resume=resume)
+        ds = collect_dataset(data, robot, poses, rig=rig_for(robot), workers=self.workers, resume=resume)
         _print_summary(ds.summary())
         ds.export_ply(0, self.out / "pose0.ply")
         run = self.out / "run-fast"
-        cfg = preset_config("fast", minutes=self.minutes)
+        cfg = preset_config("fast", minutes=minutes)
         done = (run / "run.json").exists() and read_run(run)["status"].get("done")
         if done:
-            print(f"[demo 2/3] reusing the trained model in {run}")
+            print(f"[demo 2/6] reusing the trained model in {run}")
         else:
-            print(f"[demo 2/3] training the fast self-model for {self.minutes:g} min (joint angles + clouds only)")
+            print(f"[demo 2/6] training the fast self-model for {minutes:g} min (joint angles + clouds only)")
             train(data, run, cfg, resume=(run / "run.json").exists())
-        print(f"[demo 3/3] evaluating on {self.eval_poses} test poses (belief meshes vs the true robot and the baselines)")
-        res = evaluate(run, data, EvalConfig(poses=self.eval_poses))
+        print(f"[demo 3/6] evaluating on {n_eval} test poses (belief meshes vs the true robot and the baselines)")
+        res = evaluate(run, data, EvalConfig(poses=n_eval))
         print(markdown_table(res))
-        print(f"[demo] done: dataset {data}, run {run} (eval.json, eval.md), pose 0 cloud {self.out / 'pose0.ply'}")
+        print("[demo 4/6] training the end-effector head on the frozen kinematic branch, and the from-scratch baseline")
+        if not (run / "ee_head.safetensors").exists():
+            EEHead(run=run).execute()
+        if not (run / "ee_scratch.safetensors").exists():
+            EEHead(run=run, scratch=True).execute()
+        print(f"[demo 5/6] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
+        for kind in ("touch-any", "touch-ee", "avoid"):
+            Task(kind=kind, run=str(run), n=n_tasks, overwrite=True).execute()
+        print(f"[demo 6/6] damage: the robot is changed ({self.damage}); the self-model notices and says what changed")
+        dmg = Damage.parse(self.damage)
+        obs = self.out / f"observed-{_slug(self.damage)}"
+        collect_case(ds, dmg, obs, 5, seed=1)
+        model = LearnedSelfModel.load(run)
+        diag, record = diagnose(model, obs, data, poses=5)
+        print(diag.text())
+        (run.parent / f"{run.name}-damage").mkdir(exist_ok=True)
+        atomic_write_json(run.parent / f"{run.name}-damage" / "diagnosis.json", {**record, "quick": self.quick})
+        report = write_report(self.out)
+        label = " (quick: lower accuracy than the full demo)" if self.quick else ""
+        print(f"[demo] done{label}: report {report.resolve()}")
+        print(f"[demo] dataset {data}, run {run} (eval.json, eval.md, tasks/), pose 0 cloud {self.out / 'pose0.ply'}")
 
 
 def _print_summary(s: dict) -> None:
@@ -384,6 +429,10 @@ def _print_summary(s: dict) -> None:
     print(f"on disk        {s['bytes_on_disk'] / 1e6:.1f} MB  ({s['bytes_per_pose'] / 1e3:.1f} kB per pose)")
 
 
+from .cli_damage import Adapt, DamageExperiment, Diagnose  # noqa: E402  (resilience subcommands)
+from .cli_viz import Figures, Render, Report, View  # noqa: E402  (seeing subcommands)
+from .cli_tasks import EEHead, Task  # noqa: E402  (planning subcommands)
+
 COMMANDS = Union[
     Annotated[Robots, tyro.conf.subcommand("robots")],
     Annotated[Collect, tyro.conf.subcommand("collect")],
@@ -394,6 +443,15 @@ COMMANDS = Union[
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Interpolate, tyro.conf.subcommand("interpolate")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
+    Annotated[Task, tyro.conf.subcommand("task")],
+    Annotated[EEHead, tyro.conf.subcommand("ee-head")],
+    Annotated[Diagnose, tyro.conf.subcommand("diagnose")],
+    Annotated[Adapt, tyro.conf.subcommand("adapt")],
+    Annotated[DamageExperiment, tyro.conf.subcommand("damage-experiment")],
+    Annotated[View, tyro.conf.subcommand("view")],
+    Annotated[Render, tyro.conf.subcommand("render")],
+    Annotated[Figures, tyro.conf.subcommand("figures")],
+    Annotated[Report, tyro.conf.subcommand("report")],
 ]
 
 

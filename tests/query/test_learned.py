@@ -14,7 +14,11 @@ def test_gradients_flow_to_points_and_joints(box_arm_run, box_arm_dataset):
 
     m = LearnedSelfModel.load(box_arm_run)
     pose = Dataset(box_arm_dataset)[0]
-    on_arm = pose.points_m[pose.points_m[:, 2] > 0.14][:50]  # the base box ends at z = 0.1
+    # on the arm (the base box ends at z = 0.1) and away from the joint axis, where the
+    # surface does not change with the joint angle
+    pts = pose.points_m
+    on_arm = pts[(pts[:, 2] > 0.14) & (np.linalg.norm(pts[:, :2], axis=1) > 0.1)][:50]
+    assert len(on_arm) == 50
     p = torch.tensor(on_arm, dtype=torch.float32, requires_grad=True)
     q = torch.tensor(pose.joints_rad, dtype=torch.float32, requires_grad=True)
     d = m.sdf(p, q)

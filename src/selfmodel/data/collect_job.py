@@ -111,13 +111,14 @@ def base_manifest(robot: Robot, rig: RigConfig, bounds, seed: int, source: str) 
     }
 
 
-_COMPARED = ("format", "version", "source", "robot", "urdf_sha256", "rig", "points_per_pose", "seed", "normalizer")
+_COMPARED = ("format", "version", "source", "robot", "urdf_sha256", "rig", "points_per_pose", "seed", "normalizer", "damage")
+_DEFAULTS = {"damage": {"kind": "intact"}}  # datasets made before a field existed
 
 
 def check_compatible(old: dict, new: dict, out: Path) -> None:
     new = json.loads(json.dumps(new))  # tuples -> lists, as stored
     for k in _COMPARED:
-        if old.get(k) != new.get(k):
+        if old.get(k, _DEFAULTS.get(k)) != new.get(k, _DEFAULTS.get(k)):
             raise SelfModelError(
                 f"cannot resume {out}: it was made with a different {k} "
                 f"(stored {_short(old.get(k))}, asked {_short(new.get(k))})"
@@ -154,10 +155,12 @@ def _simulate_range(sim: Simulator, start: int, end: int, counter=None) -> dict[
     }
 
 
-def _worker_init(spec_dict: dict, rig_dict: dict, bounds, seed: int, out: str, counter) -> None:
+def _worker_init(spec_dict: dict, rig_dict: dict, bounds, seed: int, out: str, counter, damage=None) -> None:
     global _SIM, _OUT, _COUNTER
+    from ..collect.damage import Damage, make_simulator
+
     robot = Robot(RobotSpec.from_dict(spec_dict))
-    _SIM = Simulator(robot, RigConfig.from_dict(rig_dict), bounds, seed)
+    _SIM = make_simulator(robot, RigConfig.from_dict(rig_dict), bounds, seed, Damage.from_dict(damage))
     _OUT, _COUNTER = Path(out), counter
 
 
@@ -193,8 +196,14 @@ def collect_dataset(
     overwrite: bool = False,
     shard_size: int = 100,
     progress: bool = True,
+    damage=None,
 ) -> Dataset:
-    """Collect ``poses`` observations of ``robot`` into ``out`` and return the dataset."""
+    """Collect ``poses`` observations of ``robot`` into ``out`` and return the dataset.
+
+    ``damage`` (a :class:`selfmodel.collect.damage.Damage`, None: intact) observes the robot
+    after that damage; it is recorded in the manifest (see :mod:`selfmodel.collect.damage`)."""
+    from ..collect.damage import Damage, damaged_link_names, make_simulator
+
     out = Path(out)
     if poses < 1:
         raise SelfModelError(f"--poses must be at least 1; got {poses}")
@@ -209,6 +218,10 @@ def collect_dataset(
             rig = rig.fitted_to(*bounds)
     rig.validate()
     manifest = base_manifest(robot, rig, bounds, seed, "sim")
+    damage = (damage or Damage()).resolved(robot)
+    manifest["damage"] = damage.to_dict()
+    if damage.kind == "stick":  # the ground-truth link frames include the stick's link
+        manifest["link_names"] = damaged_link_names(robot, damage)
     resumed = prepare_output(out, resume=resume, overwrite=overwrite)
     if resumed:
         old = read_manifest(out)
@@ -223,7 +236,7 @@ def collect_dataset(
     previous_term = _raise_on_sigterm()
     try:
         if workers == 1 or len(todo) <= 1:
-            sim = Simulator(robot, rig, bounds, seed)
+            sim = make_simulator(robot, rig, bounds, seed, damage)
             counter = _Counter()
             last = 0
             for s, e in todo:
@@ -236,7 +249,8 @@ def collect_dataset(
             with ctx.Pool(
                 workers,
                 initializer=_worker_init,
-                initargs=(robot.spec.to_dict(), rig.to_dict(), [list(map(float, b)) for b in bounds], seed, str(out), counter),
+                initargs=(robot.spec.to_dict(), rig.to_dict(), [list(map(float, b)) for b in bounds], seed, str(out), counter,
+                          damage.to_dict()),
             ) as pool:
                 pending = pool.map_async(_worker_task, todo, chunksize=1)
                 last = 0

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -42,13 +43,17 @@ class FastConfig:
     part_sharpness: float = 0.0
     """0: hard minimum over parts (exact union). > 0: soft minimum with this sharpness (in
     1 / network units); biases distances by up to ln(parts) / sharpness."""
-    kinematics: str = "mlp"
-    """'mlp': each part's pose is a small network of (sin q, cos q) (any rigid-link robot);
-    'chain': a learned serial chain of revolute joints (twists), one per joint."""
+    kinematics: str = "chain"
+    """'chain': a learned serial chain of revolute joints (an axis and a point per joint),
+    started from :mod:`selfmodel.train.chain_init`; 'mlp': each part's pose is a small network
+    of (sin q, cos q) (no chain assumed; much less accurate, kept for comparison)."""
     parts: int = 0
     """Rigid parts (0: dof + 1)."""
     kin_hidden: int = 128
     """Width of the pose network ('mlp')."""
+    residual_reach: float = 0.13
+    """How far (network units: half the scene's longest side is 1; 0.13 is 6 cm for the
+    wx200) outside its ball a part's residual network acts; 0: everywhere."""
 
 
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -162,16 +167,44 @@ class PartShapes(nn.Module):
             coss.append(c)
         return torch.cat([x, *sins, *coss], -1)
 
-    def forward(self, x_part: torch.Tensor) -> torch.Tensor:
-        """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points."""
-        h = self.features(x_part)
+    def _mlp(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Residual of part ``k`` at its points (M, 3) -> (M,)."""
+        h = self.features(x)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
+            h = torch.addmm(b[k].to(h.dtype), h, W[k].to(h.dtype))
             if i < n - 1:
                 h = torch.nn.functional.silu(h)
+        return h[:, 0].float()
+
+    def forward(self, x_part: torch.Tensor) -> torch.Tensor:
+        """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points.
+
+        With ``residual_reach`` > 0, a part's residual acts only near its ball: fully within
+        ``reach`` of the ball's surface, fading out (smoothstep) to nothing at ``2 reach``.
+        Beyond, the part is its ball and its network is not evaluated at all (the same in
+        training and in queries), which makes queries away from the body cheap."""
         ball = (x_part - self.bound_center).norm(dim=-1) - self.bound_log_radius.exp()
-        return ball + h.squeeze(-1).float()
+        reach = self.cfg.residual_reach
+        if reach <= 0:
+            h = self.features(x_part)
+            n = len(self.weights)
+            for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+                h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
+                if i < n - 1:
+                    h = torch.nn.functional.silu(h)
+            return ball + h.squeeze(-1).float()
+        t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
+        w = t * t * (3.0 - 2.0 * t)
+        out = []
+        for k in range(self.parts):
+            idx = (ball[k] < 2.0 * reach).nonzero().squeeze(1)
+            if idx.numel() == 0:
+                out.append(ball[k])
+                continue
+            res = self._mlp(k, x_part[k].index_select(0, idx))
+            out.append(ball[k].index_add(0, idx, w[k].index_select(0, idx) * res))
+        return torch.stack(out)
 
 
 class FastSDFNet(nn.Module):
@@ -227,6 +260,19 @@ class FastSDFNet(nn.Module):
     def forward(self, x_net: torch.Tensor, q_net: torch.Tensor) -> torch.Tensor:
         R, t = self.kinematic(q_net)
         return self.combine(self.part_sdf(x_net, R, t))
+
+    @torch.no_grad()
+    def init_from_chain(self, est, normalizer: Normalizer) -> None:
+        """Start from a :class:`selfmodel.train.chain_init.ChainEstimate` (world metres): the
+        chain's axes and points, and each part's ball at its explained points."""
+        if self.cfg.kinematics != "chain":
+            raise ValueError("init_from_chain needs the 'chain' kinematics")
+        f32 = dict(dtype=torch.float32, device=self.shapes.bound_center.device)
+        self.chain.axis_raw.copy_(torch.as_tensor(est.axes, **f32))
+        self.chain.point.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.points_m)), **f32))
+        self.shapes.bound_center.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.part_centres_m)), **f32)[:, None])
+        r = normalizer.distance_to_net(np.maximum(np.asarray(est.part_radii_m), 0.01))
+        self.shapes.bound_log_radius.copy_(torch.log(torch.as_tensor(r, **f32))[:, None])
 
     @torch.no_grad()
     def init_from_observation(self, cloud_net: torch.Tensor, q_net: torch.Tensor) -> None:

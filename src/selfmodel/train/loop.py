@@ -39,6 +39,7 @@ from .checkpoint import (
     save_tensors,
     write_run,
 )
+from .chain_init import ChainInitConfig
 from .samples import SampleConfig, pose_samples
 
 
@@ -73,10 +74,18 @@ class TrainConfig:
     """Seconds between checkpoints: a kill loses at most this much."""
     threads: int = 0
     """torch CPU threads (0: all cores)."""
+    snapshot_every_s: float = 0.0
+    """Keep a copy of the weights every this many seconds of training in RUN/snapshots/
+    (weights-<seconds>s.safetensors), for learning curves; 0: none."""
     device: str = "cpu"
     """'cpu' or 'cuda' (when present)."""
     samples: SampleConfig = field(default_factory=SampleConfig)
     """fast: where training points are drawn."""
+    max_poses: int = 3000
+    """fast: training targets are precomputed (before the budget starts) for at most this many
+    training poses, a seeded subset of the split; 0: all of them."""
+    chain_init: ChainInitConfig = field(default_factory=ChainInitConfig)
+    """fast ('chain' kinematics): how the kinematic chain is estimated before training."""
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -162,8 +171,12 @@ def train(
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
+    init_from: Path | None = None,
 ) -> Path:
-    """Train a self-model on a dataset into the run folder ``out``; returns ``out``."""
+    """Train a self-model on a dataset into the run folder ``out``; returns ``out``.
+
+    ``init_from``: another run folder whose weights (and model config) start the training
+    instead of a fresh initialization (fine-tuning; see :mod:`selfmodel.damage.recover`)."""
     from tqdm import tqdm
 
     from ..model.registry import build_model, model_config_for
@@ -190,6 +203,11 @@ def train(
         "split": split,
         "status": {"step": 0, "seconds": 0.0, "done": False},
     }
+    if init_from is not None:
+        init_rec = read_run(Path(init_from))
+        if init_rec["preset"] != cfg.preset or init_rec["normalizer"] != record["normalizer"]:
+            raise SelfModelError(f"cannot start from {init_from}: another preset, or other scene bounds or joint limits than {ds.path}")
+        record["model_config"], record["init_from"] = init_rec["model_config"], str(Path(init_from).resolve())
     if out.exists() and (out / "run.json").exists():
         if resume:
             old = read_run(out)
@@ -197,6 +215,8 @@ def train(
                 if old.get(k) != record[k] and not (k == "dataset" and old[k].get("manifest_sha256") == record[k]["manifest_sha256"]):
                     raise SelfModelError(f"cannot resume {out}: it was trained with a different {k}")
             record["status"] = old["status"]
+            if "chain_init" in old:
+                record["chain_init"] = old["chain_init"]
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
         else:
@@ -225,6 +245,20 @@ def train(
             step, spent = int(meta["step"]), float(meta["seconds"])
         except (KeyError, ValueError, RuntimeError) as e:
             raise SelfModelError(f"cannot resume {out}: its checkpoint is damaged ({str(e).splitlines()[0]})") from None
+    elif init_from is not None:
+        from .checkpoint import load_tensors
+
+        try:
+            model.load_state_dict(load_tensors(Path(init_from) / "weights.safetensors"))
+        except RuntimeError as e:
+            raise SelfModelError(f"weights in {init_from} do not fit the {cfg.preset} model: {str(e).splitlines()[0]}") from None
+    elif cfg.preset == "fast" and record["model_config"].get("kinematics") == "chain":
+        from .chain_init import estimate_chain_from_dataset
+
+        t_chain = time.perf_counter()
+        est = estimate_chain_from_dataset(ds, np.asarray(split["train"]), cfg.chain_init, seed=cfg.seed)
+        model.init_from_chain(est, norm)
+        record["chain_init"] = {**est.to_dict(), "seconds": round(time.perf_counter() - t_chain, 2)}
     elif cfg.preset == "fast":
         first = int(split["train"][0])
         model.init_from_observation(
@@ -237,12 +271,16 @@ def train(
     val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
-        data_tr = _FastData(ds, train_idx, norm, cfg.samples, cfg.seed, progress)
+        fit_idx = train_idx
+        if cfg.max_poses and len(train_idx) > cfg.max_poses:
+            pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
+            fit_idx = train_idx[np.sort(pick)]
+        data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, progress)
         data_va = _FastData(ds, val_idx, norm, cfg.samples, cfg.seed + 1, False)
     else:
         data_tr = _PaperData(ds, train_idx, norm)
         data_va = _PaperData(ds, val_idx, norm)
-    prep_s = time.perf_counter() - t_prep
+    prep_s = time.perf_counter() - t_prep + float(record.get("chain_init", {}).get("seconds", 0.0))
 
     budget_s = cfg.minutes * 60.0
     total_steps = cfg.steps
@@ -252,6 +290,7 @@ def train(
     last_ckpt = last_val = time.perf_counter()
     t_start, spent0, step0 = time.perf_counter(), spent, step
     loss_ema = None
+    next_snapshot = (math.floor(spent / cfg.snapshot_every_s) + 1) * cfg.snapshot_every_s if cfg.snapshot_every_s else math.inf
 
     def save():
         # one file holds everything a resume needs, so a kill at any moment leaves a
@@ -291,6 +330,10 @@ def train(
                 v = validate(model, data_va, cfg, norm, dev)
                 append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v})
                 last_val = now
+            if cfg.snapshot_every_s and spent >= next_snapshot:
+                (out / "snapshots").mkdir(exist_ok=True)
+                save_tensors(out / "snapshots" / f"weights-{int(round(spent)):05d}s.safetensors", model.state_dict())
+                next_snapshot += cfg.snapshot_every_s
             if now - last_ckpt >= cfg.checkpoint_every_s:
                 save()
                 last_ckpt = now

@@ -1,0 +1,191 @@
+"""The resilience subcommands of ``selfmodel``: ``diagnose``, ``adapt`` and
+``damage-experiment`` (registered in :mod:`selfmodel.cli`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import SelfModelError
+
+
+def _write_json(path: Path | None, obj: dict) -> None:
+    if path is None:
+        return
+    from .data.format import atomic_write_json
+
+    atomic_write_json(Path(path), obj)
+
+
+@dataclass(frozen=True)
+class Diagnose:
+    """Detect and identify a change of the body from observations: the prediction error at the
+    commanded joints against the intact robot's, then the joint angles that explain each cloud
+    (random search) compared with the commands. Prints the diagnosis (or JSON)."""
+
+    data: Path
+    """Dataset of observations to diagnose (e.g. collected with --damage)."""
+    run: Path | None = None
+    """Run folder of the self-model (omit with --oracle)."""
+    intact: Path | None = None
+    """Intact reference dataset (default: the run's training dataset)."""
+    poses: int = 5
+    """Diagnose the first N poses of --data."""
+    oracle: bool = False
+    """Use the exact SDF of the intact robot's true geometry as the self-model (an upper bound; needs --intact without --run)."""
+    always_identify: bool = False
+    """Infer the joints even when no change is detected."""
+    json: bool = False
+    """Print JSON instead of text."""
+    out: Path | None = None
+    """Also write the JSON record to this file."""
+
+    def execute(self) -> None:
+        import torch
+
+        from .damage.diagnose import diagnose
+        from .data import Dataset
+
+        torch.set_num_threads(1)  # small batches: one thread is fastest, and leaves the other cores alone
+        model, intact = _model_and_reference(self.run, self.intact, self.oracle)
+        dg, rec = diagnose(model, Dataset(self.data), intact, poses=self.poses, always_identify=self.always_identify)
+        _write_json(self.out, rec)
+        if self.json:
+            print(json.dumps(rec, indent=2))
+        else:
+            print(dg.text())
+            if self.out is not None:
+                print(f"\nwrote {self.out}")
+
+
+def _model_and_reference(run: Path | None, intact: Path | None, oracle: bool):
+    from .data import Dataset
+
+    if oracle:
+        if intact is None and run is None:
+            raise SelfModelError("--oracle needs --intact DATA (or --run RUN for its dataset)")
+        from .query import OracleSelfModel
+
+        ref = Dataset(intact) if intact is not None else _run_dataset(run)
+        return OracleSelfModel(ref.robot), ref
+    if run is None:
+        raise SelfModelError("give --run RUN (a trained self-model), or --oracle with --intact DATA")
+    from .query.learned import LearnedSelfModel
+
+    model = LearnedSelfModel.load(run)
+    ref = Dataset(intact) if intact is not None else _run_dataset(run)
+    return model, ref
+
+
+def _run_dataset(run: Path):
+    from .data import Dataset
+    from .train.checkpoint import read_run
+
+    p = Path(read_run(run).get("dataset", {}).get("path", ""))
+    if not (p / "dataset.json").exists():
+        raise SelfModelError(f"no intact reference: the run's dataset {p} is not here; pass --intact DATA")
+    return Dataset(p)
+
+
+@dataclass(frozen=True)
+class Adapt:
+    """Recover: continue training a self-model on a few observations of the changed robot
+    (the training split of --data) into a NEW run folder (the original is kept), measuring the
+    Chamfer-L1 of the belief to the changed robot's true shape every --report-every epochs."""
+
+    run: Path
+    """Run folder of the self-model to adapt (not modified)."""
+    data: Path
+    """Dataset of new observations (its training split is trained on; the paper used 50)."""
+    out: Path
+    """The new run folder."""
+    epochs: int = 100
+    """Epochs over the new observations (the paper: 100)."""
+    report_every: int = 10
+    """Epochs between measurements of the belief (the paper: 10)."""
+    eval_data: Path | None = None
+    """Dataset whose held-out poses measure the belief (default: --data's val and test poses)."""
+    eval_poses: int = 5
+    """Poses measured at each report."""
+    resolution: int = 128
+    """Marching-cubes resolution of the belief meshes."""
+    lr: float | None = None
+    """Peak learning rate (default: the original run's)."""
+    threads: int = 1
+    """torch CPU threads."""
+    seed: int = 0
+    """Seed of the batches and the samples."""
+    overwrite: bool = False
+    """Replace an existing run at --out (never the original)."""
+    json: bool = False
+    """Print JSON instead of text."""
+    quiet: bool = False
+    """No progress bars."""
+
+    def execute(self) -> None:
+        from .damage.recover import AdaptConfig, adapt, text
+
+        cfg = AdaptConfig(epochs=self.epochs, report_every=self.report_every, eval_poses=self.eval_poses,
+                          resolution=self.resolution, lr=self.lr, threads=self.threads, seed=self.seed)
+        log = None if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+        res = adapt(self.run, self.data, self.out, cfg, eval_data=self.eval_data, overwrite=self.overwrite,
+                    progress=not self.quiet and not self.json, log=log)
+        if self.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print(text(res))
+            print(f"wrote {self.out / 'adapt.json'}")
+
+
+@dataclass(frozen=True)
+class DamageExperiment:
+    """The paper's resiliency test in simulation: for each damage case, collect observations
+    of the damaged robot, detect (error gap), identify (inferred vs commanded angles) and
+    recover (Chamfer-L1 every few epochs of adaptation). Writes OUT/experiment.json and .md."""
+
+    run: Path
+    """Run folder of the intact self-model (its dataset gives the robot, rig and intact reference)."""
+    out: Path | None = None
+    """Output folder (default: RUN-damage next to the run); finished collections are reused."""
+    cases: tuple[str, ...] = ("stuck:elbow:90", "stick:0.15:0.01")
+    """Damage cases, as collect's --damage."""
+    observations: int = 5
+    """Observations diagnosed per case."""
+    train_observations: int = 50
+    """New observations to adapt on (the paper: 50)."""
+    epochs: int = 100
+    """Adaptation epochs (the paper: 100)."""
+    report_every: int = 10
+    """Epochs between measurements (the paper: 10)."""
+    eval_poses: int = 5
+    """Held-out poses measuring the belief."""
+    resolution: int = 128
+    """Marching-cubes resolution of the belief meshes."""
+    no_adapt: bool = False
+    """Skip the recovery step."""
+    workers: int = 1
+    """Collection worker processes."""
+    json: bool = False
+    """Print JSON instead of Markdown."""
+    quiet: bool = False
+    """No progress bars and no log lines."""
+
+    def execute(self) -> None:
+        from .damage.experiment import ExperimentConfig, experiment_text, run_experiment
+
+        out = self.out or self.run.parent / f"{self.run.name}-damage"
+        cfg = ExperimentConfig(cases=self.cases, observations=self.observations, train_observations=self.train_observations,
+                               epochs=self.epochs, report_every=self.report_every, eval_poses=self.eval_poses,
+                               resolution=self.resolution, workers=self.workers, adapt=not self.no_adapt)
+        log = (lambda s: None) if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+        res = run_experiment(self.run, out, cfg, progress=not self.quiet and not self.json, log=log)
+        if self.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print(experiment_text(res))
+            print(f"wrote {out / 'experiment.json'} and {out / 'experiment.md'}")
+
+
+__all__ = ["Adapt", "DamageExperiment", "Diagnose"]

@@ -1,0 +1,110 @@
+"""Detect and identify from datasets: what ``selfmodel diagnose`` runs.
+
+The observations come from one dataset (the first ``poses`` poses, or chosen indices); the
+intact reference from another, which must record no damage. Its held-out poses (val and test
+split) calibrate the threshold (:mod:`selfmodel.damage.detect`); an intact pose with the same
+commanded joints as an observation, when there is one, gives that observation's paired gap.
+The damage a simulated dataset records is ground truth: it is reported beside the diagnosis
+for checking and never used by it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import SelfModelError
+from .detect import MIN_POINTS, DetectConfig, Observations, calibrate, detect, paired_reference
+from .identify import Diagnosis, IdentifyConfig, identify
+
+
+def check_model_data(model, ds, what: str) -> None:
+    """``ds`` must be of the model's robot, joints and scene bounds, with enough points."""
+    from .recover import check_data_for_model
+
+    rec = getattr(model, "record", None)
+    if rec:
+        check_data_for_model(rec, ds, what)
+    else:
+        robot = getattr(model, "robot", None)
+        name = getattr(robot, "name", None)
+        if (name is not None and name != ds.robot_spec.name) or tuple(model.joint_names) != tuple(ds.joint_names):
+            raise SelfModelError(
+                f"{what} {ds.path} is of robot {ds.robot_spec.name!r} ({', '.join(ds.joint_names)}); "
+                f"the model is of {name!r} ({', '.join(model.joint_names)})"
+            )
+        lo, hi = model.bounds_m
+        if not (np.allclose(lo, ds.bounds_m[0], atol=1e-9) and np.allclose(hi, ds.bounds_m[1], atol=1e-9)):
+            raise SelfModelError(f"{what} {ds.path} has other scene bounds than the model")
+    if ds.points_per_pose < MIN_POINTS:
+        raise SelfModelError(f"{what} {ds.path} has too few points per pose ({ds.points_per_pose}; at least {MIN_POINTS})")
+
+
+def check_intact(ds) -> None:
+    """Refuse a dataset that records a damage as the intact reference."""
+    from ..collect.damage import damage_of_manifest
+
+    d = damage_of_manifest(ds.manifest)
+    if not d.is_intact:
+        raise SelfModelError(
+            f"the intact reference {ds.path} records a damage ({d.describe()}): pass observations of the intact robot"
+        )
+
+
+def reference_indices(ds, cfg: DetectConfig) -> list[int]:
+    """Intact poses to calibrate on: the held-out (val, test) poses first, then the others."""
+    sp = ds.split
+    idx = [int(i) for i in list(sp["val"]) + list(sp["test"])]
+    if len(idx) < cfg.max_reference:
+        idx += [i for i in range(len(ds)) if i not in set(idx)][: cfg.max_reference - len(idx)]
+    return sorted(idx[: cfg.max_reference])
+
+
+def diagnose(
+    model,
+    data,
+    intact,
+    *,
+    poses: int = 5,
+    indices=None,
+    detect_cfg: DetectConfig = DetectConfig(),
+    identify_cfg: IdentifyConfig = IdentifyConfig(),
+    always_identify: bool = False,
+) -> tuple[Diagnosis, dict]:
+    """Detect and identify a change from the observations in dataset ``data`` (a path or a
+    :class:`selfmodel.Dataset`) against the intact dataset ``intact``.
+
+    Returns the diagnosis and a JSON-ready record (the diagnosis, the datasets, and the
+    damage ``data`` records, for checking)."""
+    from ..collect.damage import damage_of_manifest
+    from ..data import Dataset
+
+    ds = data if isinstance(data, Dataset) else Dataset(data)
+    ref_ds = intact if isinstance(intact, Dataset) else Dataset(intact)
+    check_intact(ref_ds)
+    check_model_data(model, ds, "the observations")
+    check_model_data(model, ref_ds, "the intact reference")
+    if indices is None:
+        if poses < 1:
+            raise SelfModelError(f"--poses must be at least 1; got {poses}")
+        indices = list(range(min(int(poses), len(ds))))
+    else:
+        indices = [int(i) for i in indices]
+        bad = [i for i in indices if not 0 <= i < len(ds)]
+        if bad:
+            raise SelfModelError(f"pose {bad[0]} is out of range for {ds.path} ({len(ds)} poses)")
+    obs = Observations.from_dataset(ds, indices)
+    ref = Observations.from_dataset(ref_ds, reference_indices(ref_ds, detect_cfg))
+    cal = calibrate(model, ref, detect_cfg)
+    paired = paired_reference(model, obs, ref_ds, detect_cfg) if ref_ds.path.resolve() != ds.path.resolve() else None
+    det = detect(model, obs, cal, detect_cfg, paired)
+    dg = identify(model, obs, det, cal, identify_cfg, run_search=True if always_identify else None)
+    record = {
+        "observations": str(ds.path),
+        "intact_reference": str(ref_ds.path),
+        "diagnosis": dg.to_dict(),
+        "recorded_damage": damage_of_manifest(ds.manifest).to_dict(),
+    }
+    return dg, record
+
+
+__all__ = ["check_intact", "check_model_data", "diagnose", "reference_indices"]

@@ -1,0 +1,225 @@
+"""Seeded task generation for the three planning tasks, and the sample points on targets.
+
+A task is a 4 cm sphere (radius 2 cm). It is drawn from the robot's reachable space by
+construction: a valid configuration ``q_src`` is drawn uniformly within the joint limits
+(rejected when invalid, :meth:`Robot.sample_valid`), and the sphere is placed so that the body
+at ``q_src`` touches it (touch-any: on the outward normal of a random point of the moving
+links' surface; touch-EE and avoid: through the end-effector point, on a random direction that
+keeps the sphere off the body). So every task has a known solution (``q_src`` is kept as the
+certificate; the solvers never see it). A draw is rejected, and re-drawn, when the sphere
+leaves the scene bounds or dips below the floor, when it touches the robot at the home pose
+(all joints 0, clipped to the limits; the paper discards those), and for the avoid task when
+it comes within 2 cm of the obstacle or ``q_src`` comes within ``clearance`` of the obstacle.
+
+The generator uses the true geometry: it is the environment, not the planner.
+
+The obstacle of the avoid task is the paper's: a 20 cm cube whose bottom face is 40 cm above
+the base (floor z = 0), centred over the base; for other robots both lengths are scaled by
+the height of the robot's scene bounds over the WidowX 200's (0.84 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import SelfModelError
+from ..robots.robot import Robot
+
+#: Radius of the target spheres, metres (the paper's 4 cm diameter).
+SPHERE_RADIUS_M = 0.02
+
+#: Height of the WidowX 200's scene bounds (the reference for scaling the obstacle), metres.
+WX200_HEIGHT_M = 0.84
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box obstacle, world metres."""
+
+    center_m: tuple[float, float, float]
+    size_m: tuple[float, float, float]
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.asarray(self.center_m) - np.asarray(self.size_m) / 2
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.asarray(self.center_m) + np.asarray(self.size_m) / 2
+
+    def to_dict(self) -> dict:
+        return {"center_m": list(self.center_m), "size_m": list(self.size_m)}
+
+
+@dataclass(frozen=True)
+class SphereTask:
+    """One target sphere."""
+
+    index: int
+    center_m: tuple[float, float, float]
+    radius_m: float
+    q_src_rad: tuple[float, ...] = field(default=(), repr=False)
+    """A configuration that solves the task (ground truth; the solvers never see it)."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["center_m"] = list(self.center_m)
+        d["q_src_rad"] = list(self.q_src_rad)
+        return d
+
+
+def home_pose(q_lower_rad, q_upper_rad) -> np.ndarray:
+    """All joints 0, clipped to the limits."""
+    lo, hi = np.asarray(q_lower_rad, float), np.asarray(q_upper_rad, float)
+    return np.clip(np.zeros_like(lo), lo, hi)
+
+
+def paper_obstacle(robot: Robot) -> Box:
+    """The paper's obstacle (see the module docstring), scaled for robots other than wx200."""
+    lo, hi = robot.scene_bounds()
+    s = 1.0 if robot.name == "wx200" else float(hi[2] - lo[2]) / WX200_HEIGHT_M
+    edge, bottom = 0.20 * s, 0.40 * s
+    return Box(center_m=(0.0, 0.0, bottom + edge / 2), size_m=(edge, edge, edge))
+
+
+def check_center(center_m, what: str = "sphere centre") -> np.ndarray:
+    """A finite (3,) point, or a one-line SelfModelError."""
+    try:
+        c = np.asarray(center_m, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SelfModelError(f"the {what} must be three numbers (metres)") from None
+    if c.shape != (3,):
+        raise SelfModelError(f"the {what} must be three numbers (metres); got {c.size}")
+    if not np.all(np.isfinite(c)):
+        raise SelfModelError(f"the {what} contains NaN or infinity")
+    return c
+
+
+def check_radius(radius_m) -> float:
+    try:
+        r = float(radius_m)
+    except (TypeError, ValueError):
+        raise SelfModelError(f"the sphere radius must be a number of metres; got {radius_m!r}") from None
+    if not (np.isfinite(r) and r > 0):
+        raise SelfModelError(f"the sphere radius must be a positive finite number of metres; got {radius_m!r}")
+    return r
+
+
+def sphere_surface_points(center_m, radius_m: float, n: int) -> np.ndarray:
+    """``n`` points spread evenly on a sphere's surface (Fibonacci lattice), (n, 3) metres."""
+    c = check_center(center_m)
+    r = check_radius(radius_m)
+    if n < 1:
+        raise SelfModelError(f"the number of points on the sphere must be >= 1; got {n}")
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (1.0 + 5.0**0.5) * i
+    rho = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    return c + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1)
+
+
+def box_surface_points(box: Box, spacing_m: float = 0.02, interior_m: float | None = None) -> np.ndarray:
+    """Points on the six faces of a box on a grid of about ``spacing_m`` (edges and corners
+    included, each once), (N, 3) metres; with ``interior_m``, also the points strictly inside
+    the box of a grid of about that spacing (they catch a body part wholly inside the box,
+    which no face point sees)."""
+    if not spacing_m > 0:
+        raise SelfModelError(f"the obstacle point spacing must be positive; got {spacing_m!r}")
+    lo, hi = box.lower, box.upper
+    inner = np.zeros((0, 3))
+    if interior_m is not None:
+        if not interior_m > 0:
+            raise SelfModelError(f"the interior point spacing must be positive; got {interior_m!r}")
+        g = [np.linspace(lo[k], hi[k], max(2, int(np.ceil((hi[k] - lo[k]) / interior_m)) + 1))[1:-1] for k in range(3)]
+        inner = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+    axes = [np.linspace(lo[k], hi[k], max(2, int(np.ceil((hi[k] - lo[k]) / spacing_m)) + 1)) for k in range(3)]
+    pts = []
+    for k in range(3):
+        a, b = [axes[m] for m in range(3) if m != k]
+        A, Bm = np.meshgrid(a, b, indexing="ij")
+        for v in (lo[k], hi[k]):
+            P = np.empty(A.shape + (3,))
+            others = [m for m in range(3) if m != k]
+            P[..., k] = v
+            P[..., others[0]] = A
+            P[..., others[1]] = Bm
+            pts.append(P.reshape(-1, 3))
+    P = np.concatenate(pts)
+    return np.concatenate([np.unique(np.round(P, 9), axis=0), inner])
+
+
+def _sphere_inside(center: np.ndarray, r: float, lo: np.ndarray, hi: np.ndarray) -> bool:
+    lo = np.maximum(lo, [-np.inf, -np.inf, 0.0])
+    return bool(np.all(center - r >= lo) and np.all(center + r <= hi))
+
+
+def _box_sphere_distance(box: Box, center: np.ndarray, r: float) -> float:
+    d = np.maximum(np.maximum(box.lower - center, center - box.upper), 0.0)
+    return float(np.linalg.norm(d)) - r
+
+
+def make_tasks(
+    robot: Robot,
+    n: int,
+    seed: int = 0,
+    kind: str = "any",
+    radius_m: float = SPHERE_RADIUS_M,
+    obstacle: Box | None = None,
+    clearance_m: float = 0.04,
+    max_draws: int | None = None,
+) -> list[SphereTask]:
+    """``n`` seeded sphere tasks for ``kind`` 'any' (touch with any part), 'ee' (touch with the
+    end effector) or 'avoid' (touch with the end effector, ``obstacle`` in the way: default the
+    paper's). The same (robot, n, seed, kind) always gives the same tasks."""
+    from .scoring import GroundTruth
+
+    if kind not in ("any", "ee", "avoid"):
+        raise SelfModelError(f"unknown task kind {kind!r}; kinds: any, ee, avoid")
+    if n < 1:
+        raise SelfModelError(f"the number of tasks must be >= 1; got {n}")
+    r = check_radius(radius_m)
+    if kind == "avoid" and obstacle is None:
+        obstacle = paper_obstacle(robot)
+    gt = GroundTruth(robot)
+    lo, hi = robot.scene_bounds()
+    q_home = home_pose(robot.q_lower_rad, robot.q_upper_rad)
+    moving = [l for l in range(robot.num_links) if l not in robot.static_links]
+    rng = np.random.default_rng([seed, {"any": 0, "ee": 1, "avoid": 2}[kind]])
+    tasks: list[SphereTask] = []
+    draws = 0
+    limit = max_draws if max_draws is not None else 200 * n
+    while len(tasks) < n:
+        draws += 1
+        if draws > limit:
+            raise SelfModelError(f"could not draw {n} {kind} tasks for {robot.name} in {limit} draws")
+        q = robot.sample_valid(1, rng, bounds=(lo, hi))[0]
+        if kind == "any":
+            mesh = robot.posed_mesh(q, links=moving)
+            areas = mesh.area_faces
+            f = rng.choice(len(areas), p=areas / areas.sum())
+            u, v = rng.uniform(size=2)
+            if u + v > 1:
+                u, v = 1 - u, 1 - v
+            tri = mesh.triangles[f]
+            p = tri[0] + u * (tri[1] - tri[0]) + v * (tri[2] - tri[0])
+            c = p + r * mesh.face_normals[f]
+        else:
+            e = robot.ee_position(q)
+            c = e + r * gt.outward_normal(q, e)
+        if not _sphere_inside(c, r, lo, hi):
+            continue
+        d_src = gt.sphere_distance(q, c, r)[0]
+        if kind == "any" and abs(d_src) > 1e-3:
+            continue  # the normal of a concave spot: the sphere hits another part
+        if gt.sphere_distance(q_home, c, r)[0] <= 0.0:
+            continue  # touches the robot at the home pose
+        if obstacle is not None:
+            if _box_sphere_distance(obstacle, c, r) < 0.02:
+                continue
+            if gt.box_distance(q, obstacle)[0] < clearance_m:
+                continue
+        tasks.append(SphereTask(index=len(tasks), center_m=tuple(map(float, c)), radius_m=r,
+                                q_src_rad=tuple(map(float, q))))
+    return tasks

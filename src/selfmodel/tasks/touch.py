@@ -1,0 +1,292 @@
+"""Touch a sphere: batched gradient descent on the joint angles through a self-model.
+
+The paper's tasks 1 and 3 ("touch a 3D sphere with any part of the body", "... with the end
+effector"). From ``starts`` initial joint sets at once (the home pose and seeded uniform draws
+within the joint limits) Adam descends on the joints of
+
+    L(q) = lambda_EE * | ||E(q) - c|| - r |
+           + lambda_SDF * ( (|min_p f(T_p, q)| + |f(c, q) - r|) / 2 + mean_p relu(-f(T_p, q)) )
+
+where ``f`` is the self-model's SDF, ``T_p`` are ``points`` points spread on the sphere's
+surface (centre ``c``, radius ``r``) and ``E`` an end-effector predictor (see
+:mod:`selfmodel.tasks.ee_head`). The body term is zero exactly when the body touches the
+sphere without entering it: its closest sample point is on the surface, none is inside, and
+the body is ``r`` from the centre (for an exact SDF, ``f(c, q) - r`` is the exact distance
+between the body and the ball: it catches an edge poking between the sample points). (The
+paper minimizes the plain sum of ``f`` over the sphere points; that sum keeps falling as the
+body pushes into the sphere, so we use the touching form.) The EE term is the distance from
+the predicted EE point to the sphere's surface. Touch-any is ``lambda_EE = 0, lambda_SDF = 1``.
+After every step the joints are clamped to the joint limits (the paper clamps to [-pi, pi]).
+The learning rate decays on a cosine from ``lr`` to ``lr / 50``; the loop stops early once the
+best start's predicted distance is below ``early_stop_m`` (with ``feasible``: once one of the
+eight best starts that close passes the test).
+
+Every start keeps the best joints it visited. The answer is the start with the lowest objective (touch-EE: the lowest predicted EE distance;
+on the wx200 the EE point is the centre of the palm, so the fingers straddle a touched sphere
+and the body term cannot reach 0) among those ``feasible`` accepts, when given (the avoid task
+passes its collision rule). The early stop looks at the predicted distance of the start with
+the lowest objective. ``status`` is ``"touched"`` when the
+predicted distance (of the body, or of the EE point, to the sphere's surface) is within
+``tolerance_m``, else ``"unreachable"`` with the best attempt: the model believes the sphere
+cannot be reached.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import SelfModelError
+from ..query.base import SelfModel
+from .problems import check_center, check_radius, home_pose, sphere_surface_points
+
+
+@dataclass(frozen=True)
+class TouchOptions:
+    """Settings of the joint-space descent."""
+
+    starts: int = 64
+    """Initial joint sets optimized at once (the home pose and seeded uniform draws)."""
+    iterations: int = 150
+    """Adam steps at most (the paper: 500)."""
+    lr: float = 0.05
+    """Initial Adam learning rate, radians; cosine decay to lr / 50."""
+    points: int = 32
+    """Points on the sphere's surface where the SDF is queried."""
+    tolerance_m: float = 0.005
+    """Predicted distance above which the answer is reported 'unreachable'."""
+    early_stop_m: float = 2e-4
+    """Stop once the best start's predicted distance is below this (checked every 10 steps); 0: never."""
+    seed: int = 0
+    """Seed of the initial joint sets."""
+
+    def __post_init__(self) -> None:
+        for name in ("starts", "iterations", "points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise SelfModelError(f"touch option {name} must be a positive integer; got {v!r}")
+        for name in ("lr", "tolerance_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise SelfModelError(f"touch option {name} must be a positive number; got {v!r}")
+        if not (math.isfinite(self.early_stop_m) and self.early_stop_m >= 0):
+            raise SelfModelError(f"touch option early_stop_m must be >= 0; got {self.early_stop_m!r}")
+
+
+@dataclass
+class TouchResult:
+    """The answer of a touch task and its diagnostics (all predicted figures are the model's)."""
+
+    q_rad: np.ndarray
+    """(dof,) the chosen joint angles."""
+    status: str
+    """'touched' or 'unreachable' (predicted distance above the tolerance)."""
+    predicted_distance_m: float
+    """The model's distance of the body (touch-any: min of the sample points' SDF and f(c) - r)
+    or of the EE point (touch-EE) to the sphere's surface."""
+    objective: float
+    """L(q) of the answer (metres)."""
+    iterations: int
+    """Adam steps run."""
+    seconds: float
+    """Wall time of the search."""
+    starts: int
+    """Initial joint sets."""
+    feasible_starts: int = -1
+    """Starts the ``feasible`` test accepted at the end (-1: no test)."""
+    lambda_ee: float = 0.0
+    lambda_sdf: float = 1.0
+    candidates_q_rad: np.ndarray | None = field(default=None, repr=False)
+    """(starts, dof) every start's final joints, in the ranking order (feasible first)."""
+    candidates_predicted_m: np.ndarray | None = field(default=None, repr=False)
+    """(starts,) their predicted distances."""
+    candidates_feasible: np.ndarray | None = field(default=None, repr=False)
+    """(starts,) bool: whether ``feasible`` accepted each (all True without a test)."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["q_rad"] = [float(x) for x in self.q_rad]
+        for k in ("candidates_q_rad", "candidates_predicted_m", "candidates_feasible"):
+            d.pop(k)
+        return d
+
+
+def joint_limits(model: SelfModel) -> tuple[np.ndarray, np.ndarray]:
+    """Joint limits (lower, upper) radians known to a self-model: the oracle's robot, or a
+    learned model's normalizer."""
+    robot = getattr(model, "robot", None)
+    if robot is not None:
+        return np.asarray(robot.q_lower_rad, float), np.asarray(robot.q_upper_rad, float)
+    norm = getattr(model, "normalizer", None)
+    if norm is not None:
+        return np.asarray(norm.q_lower_rad, float), np.asarray(norm.q_upper_rad, float)
+    raise SelfModelError(f"{type(model).__name__} does not say its joint limits; pass limits=(lower, upper)")
+
+
+def initial_joints(lower: np.ndarray, upper: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """The home pose and ``n - 1`` seeded uniform draws within the limits, (n, dof)."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(lower, upper, size=(n, len(lower)))
+    q[0] = home_pose(lower, upper)
+    return q
+
+
+def _body_term(d: torch.Tensor, d_center: torch.Tensor, r: float) -> torch.Tensor:
+    """SDF (B, P) at the sphere points and (B,) at its centre -> (B,) touching error."""
+    return 0.5 * (d.amin(dim=1).abs() + (d_center - r).abs()) + torch.relu(-d).mean(dim=1)
+
+
+def touch(
+    model: SelfModel,
+    center_m,
+    radius_m: float = 0.02,
+    *,
+    ee: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    lambda_ee: float = 0.0,
+    lambda_sdf: float = 1.0,
+    options: TouchOptions = TouchOptions(),
+    limits: tuple[np.ndarray, np.ndarray] | None = None,
+    feasible: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> TouchResult:
+    """Minimize ``L(q)`` (module docstring) from many starts at once and return the best.
+
+    Args:
+        model: the self-model (its SDF must be differentiable w.r.t. the joints: a learned
+            model, or :class:`~selfmodel.tasks.kinematics.DifferentiableOracle`).
+        center_m, radius_m: the sphere, world metres.
+        ee: end-effector predictor, torch (B, dof) radians -> (B, 3) world metres; needed
+            when ``lambda_ee > 0``.
+        lambda_ee, lambda_sdf: weights of the EE term and the body term.
+        options: the descent's settings.
+        limits: joint limits (default :func:`joint_limits` of the model).
+        feasible: optional test (n, dof) numpy -> (n,) bool; the answer is the best start it accepts.
+    """
+    c = check_center(center_m)
+    r = check_radius(radius_m)
+    for name, v in (("lambda_ee", lambda_ee), ("lambda_sdf", lambda_sdf)):
+        if not (math.isfinite(v) and v >= 0):
+            raise SelfModelError(f"{name} must be a finite number >= 0; got {v!r}")
+    if lambda_ee + lambda_sdf <= 0:
+        raise SelfModelError("lambda_ee and lambda_sdf cannot both be 0")
+    if lambda_ee > 0 and ee is None:
+        raise SelfModelError("touching with the end effector needs an end-effector predictor (ee=...)")
+    lo, hi = limits if limits is not None else joint_limits(model)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if lo.shape != (model.dof,) or hi.shape != (model.dof,):
+        raise SelfModelError(f"joint limits must have {model.dof} values each")
+    o = options
+    t0 = time.perf_counter()
+    dtype = torch.float64 if model.compute_dtype == torch.float64 else torch.float32
+    dev = model.device
+    pts = torch.as_tensor(np.concatenate([c[None], sphere_surface_points(c, r, o.points)]), dtype=dtype, device=dev)
+    c_t = torch.as_tensor(c, dtype=dtype, device=dev)
+    lo_t, hi_t = torch.as_tensor(lo, dtype=dtype, device=dev), torch.as_tensor(hi, dtype=dtype, device=dev)
+    q = torch.as_tensor(initial_joints(lo, hi, o.starts, o.seed), dtype=dtype, device=dev).requires_grad_(True)
+    opt = torch.optim.Adam([q], lr=o.lr)
+
+    def objective(qq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) objective and (B,) predicted distance."""
+        L = torch.zeros(qq.shape[0], dtype=dtype, device=dev)
+        pred = None
+        if lambda_sdf > 0 or lambda_ee == 0:
+            d = model.sdf(pts, qq)
+            body = _body_term(d[:, 1:], d[:, 0], r)
+            L = L + lambda_sdf * body
+            pred = torch.minimum(d[:, 1:].amin(dim=1), d[:, 0] - r)
+        if lambda_ee > 0:
+            e = ee(qq).to(dtype)
+            e_err = ((e - c_t).norm(dim=-1) - r).abs()
+            L = L + lambda_ee * e_err
+            pred = e_err
+        return L, pred
+
+    def rank_key(L: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        return pred.abs() if lambda_ee > 0 else L
+
+    # every start keeps the best joints it has visited (Adam may step away from a minimum)
+    best_q = q.detach().clone()
+    best_key = torch.full((o.starts,), float("inf"), dtype=dtype, device=dev)
+    best_L = torch.full_like(best_key, float("inf"))
+    best_pred = torch.full_like(best_key, float("inf"))
+    it = 0
+    for it in range(1, o.iterations + 2):
+        L, pred = objective(q)
+        if not bool(torch.isfinite(L).all()):
+            raise SelfModelError("the self-model returned NaN or infinity during the search (corrupted model?)")
+        with torch.no_grad():
+            key = rank_key(L, pred)
+            better = key < best_key
+            best_q[better], best_key[better] = q.detach()[better], key[better]
+            best_L[better], best_pred[better] = L.detach()[better], pred.detach()[better]
+        if it > o.iterations:
+            it -= 1
+            break
+        if o.early_stop_m > 0 and it % 10 == 0:
+            with torch.no_grad():
+                if feasible is None:
+                    if float(best_pred[torch.argmin(best_key)].abs()) < o.early_stop_m:
+                        break
+                else:  # the few best that are close enough, if one of them passes the test
+                    close = torch.nonzero(best_pred.abs() < o.early_stop_m).flatten()
+                    close = close[torch.argsort(best_key[close])][:8].cpu().numpy()
+                    if len(close) and bool(np.asarray(feasible(best_q.cpu().double().numpy()[close])).any()):
+                        break
+        for g in opt.param_groups:
+            g["lr"] = o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations)))
+        opt.zero_grad(set_to_none=True)
+        L.sum().backward()
+        opt.step()
+        with torch.no_grad():
+            q.copy_(torch.maximum(torch.minimum(q, hi_t), lo_t))
+    q, L, pred = best_q, best_L, best_pred
+    q_np = q.detach().cpu().double().numpy()
+    L_np = L.detach().cpu().double().numpy()
+    pred_np = pred.detach().cpu().double().numpy()
+    if not np.all(np.isfinite(L_np)):
+        raise SelfModelError("the self-model returned NaN or infinity during the search (corrupted model?)")
+    n_feasible = -1
+    ok = np.ones(len(q_np), dtype=bool)
+    # touch-EE answers are ranked by the predicted EE distance (the task's figure), touch-any by L
+    order_key = np.abs(pred_np) if lambda_ee > 0 else L_np.copy()
+    if feasible is not None:
+        ok = np.asarray(feasible(q_np), dtype=bool)
+        n_feasible = int(ok.sum())
+        order_key = np.where(ok, order_key, order_key + 1e6)
+    order = np.argsort(order_key, kind="stable")
+    b = int(order[0])
+    pred_b = float(pred_np[b])
+    touched = abs(pred_b) <= o.tolerance_m and (feasible is None or n_feasible > 0)
+    return TouchResult(
+        q_rad=q_np[b],
+        status="touched" if touched else "unreachable",
+        predicted_distance_m=pred_b,
+        objective=float(L_np[b]),
+        iterations=it,
+        seconds=time.perf_counter() - t0,
+        starts=o.starts,
+        feasible_starts=n_feasible,
+        lambda_ee=float(lambda_ee),
+        lambda_sdf=float(lambda_sdf),
+        candidates_q_rad=q_np[order],
+        candidates_predicted_m=pred_np[order],
+        candidates_feasible=ok[order],
+    )
+
+
+def touch_any(model: SelfModel, center_m, radius_m: float = 0.02, options: TouchOptions = TouchOptions(),
+              limits=None) -> TouchResult:
+    """Touch the sphere with any part of the body (the paper's task 1)."""
+    return touch(model, center_m, radius_m, options=options, limits=limits)
+
+
+def touch_ee(model: SelfModel, center_m, radius_m: float = 0.02, *, ee, lambda_ee: float = 0.8,
+             lambda_sdf: float = 0.2, options: TouchOptions = TouchOptions(), limits=None,
+             feasible=None) -> TouchResult:
+    """Touch the sphere with the end effector (the paper's task 3; its best weights 0.8 / 0.2)."""
+    return touch(model, center_m, radius_m, ee=ee, lambda_ee=lambda_ee, lambda_sdf=lambda_sdf,
+                 options=options, limits=limits, feasible=feasible)

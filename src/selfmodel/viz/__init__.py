@@ -1,0 +1,5 @@
+"""Seeing the self-model: headless renders (:mod:`.render`), the paper's figures from the
+stages' JSON (:mod:`.figures`), the interactive web viewer (:mod:`.viewer`, needs the
+``view`` extra: viser) and the run report (:mod:`.report`).
+
+Submodules are imported on use; importing :mod:`selfmodel.viz` costs nothing."""

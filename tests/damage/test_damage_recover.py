@@ -1,0 +1,81 @@
+"""Recover: fine-tuning a run on observations of the changed robot into a new run folder."""
+
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+
+from selfmodel.collect.damage import Damage
+from selfmodel.damage.recover import AdaptConfig, adapt, poses_for_train_count, steps_per_epoch, text
+from selfmodel.data import Dataset
+from selfmodel.data.collect_job import collect_dataset
+from selfmodel.data.format import make_split
+from selfmodel.errors import SelfModelError
+
+
+def _digest(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def box_stick_data(box_arm_dataset, tmp_path_factory):
+    """The box arm with a 10 cm stick on its tip: 24 poses to adapt on, 3 to evaluate."""
+    from selfmodel.collect.rig import RigConfig
+
+    intact = Dataset(box_arm_dataset)
+    rig = RigConfig.from_dict(intact.manifest["rig"])
+    root = tmp_path_factory.mktemp("box_stick")
+    dmg = Damage.stick(0.1, 0.015, (0.0, 0.0, 1.0))
+    new = collect_dataset(root / "new", intact.robot, 24, rig=rig, seed=5, progress=False, damage=dmg)
+    ev = collect_dataset(root / "eval", intact.robot, 3, rig=rig, seed=6, progress=False, damage=dmg)
+    return new.path, ev.path
+
+
+def test_adapt_writes_a_new_run_and_keeps_the_original(box_arm_run, box_stick_data, tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    new, ev = box_stick_data
+    before = _digest(box_arm_run)
+    out = tmp_path / "adapted"
+    cfg = AdaptConfig(epochs=30, report_every=15, eval_poses=3, resolution=48, chamfer_samples=4000)
+    res = adapt(box_arm_run, new, out, cfg, eval_data=ev, progress=False)
+    assert _digest(box_arm_run) == before  # the original is untouched
+    assert (out / "weights.safetensors").exists() and (out / "adapt.json").exists()
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["init_from"] == str(box_arm_run.resolve()) and rec["status"]["done"]
+    n_train = len(Dataset(new).split["train"])
+    spe = steps_per_epoch(n_train, rec["train_config"]["poses_per_step"])
+    assert res["observations"] == n_train and res["steps_per_epoch"] == spe
+    assert [c["epoch"] for c in res["curve"]] == [0, 15, 30]
+    assert [c["step"] for c in res["curve"]] == [0, 15 * spe, 30 * spe]
+    assert rec["status"]["step"] == 30 * spe
+    assert all(math.isfinite(c["chamfer_mean_m"]) for c in res["curve"])
+    assert res["after_m"] < res["before_m"], text(res)  # the belief moved towards the changed body
+    assert res["intact_m"] is not None and res["target"].startswith("true mesh")
+    assert "epoch" in text(res)
+    # --out must be new; the original is never the target
+    with pytest.raises(SelfModelError, match="original run"):
+        adapt(box_arm_run, new, box_arm_run, cfg, progress=False)
+    with pytest.raises(SelfModelError, match="already exists"):
+        adapt(box_arm_run, new, out, cfg, progress=False)
+
+
+def test_adapt_refuses_data_of_another_robot(box_arm_run, tmp_path):
+    from damage_fixtures import small_rig
+    from selfmodel.robots import load_robot
+
+    wx = load_robot("wx200")
+    other = collect_dataset(tmp_path / "wx", wx, 2, rig=small_rig(points=512), progress=False)
+    wx.close()
+    with pytest.raises(SelfModelError, match="is of robot 'wx200'"):
+        adapt(box_arm_run, other.path, tmp_path / "out", AdaptConfig(epochs=1), progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_poses_for_exact_train_count():
+    for n in (5, 50):
+        p = poses_for_train_count(n, seed=3)
+        assert len(make_split(p, 3)["train"]) == n and len(make_split(p - 1, 3)["train"]) < n

@@ -1,0 +1,61 @@
+"""The EE head on a tiny trained run, and the planning subcommands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from selfmodel.cli import main
+from selfmodel.errors import SelfModelError
+from selfmodel.tasks.ee_head import HEAD_FILE, REPORT_FILE, SCRATCH_FILE, EEHeadConfig, EEPredictor, train_ee_head
+
+
+def test_ee_head_and_scratch_train_save_and_predict(box_arm_run):
+    from selfmodel.data import Dataset
+    from selfmodel.train.checkpoint import read_run
+
+    rec = read_run(box_arm_run)
+    ds = Dataset(rec["dataset"]["path"])
+    tr, te = np.asarray(rec["split"]["train"]), np.asarray(rec["split"]["test"])
+    trivial = np.linalg.norm(ds.gather("ee_m", te) - ds.gather("ee_m", tr).mean(0), axis=1).mean()
+    for scratch in (False, True):
+        rep = train_ee_head(box_arm_run, scratch, EEHeadConfig(steps=400, lr_scratch=1e-3))
+        assert (box_arm_run / (SCRATCH_FILE if scratch else HEAD_FILE)).exists()
+        assert rep["errors"]["test"]["mean_m"] < trivial  # better than guessing the mean EE point
+        ee = EEPredictor.from_run(box_arm_run, scratch=scratch)
+        q = torch.tensor(ds.joints_rad[te], dtype=torch.float32, requires_grad=True)
+        p = ee(q)
+        assert p.shape == (len(te), 3)
+        p.sum().backward()
+        assert q.grad is not None and torch.isfinite(q.grad).all()
+        err = np.linalg.norm(p.detach().numpy() - ds.gather("ee_m", te), axis=1).mean()
+        assert err == pytest.approx(rep["errors"]["test"]["mean_m"], rel=1e-3, abs=1e-5)
+    report = json.loads((box_arm_run / REPORT_FILE).read_text())
+    assert set(report) == {"head", "scratch"}
+
+
+def test_ee_head_missing_is_a_clear_error(tmp_path):
+    with pytest.raises(SelfModelError, match="ee-head"):
+        EEPredictor.from_run(tmp_path)
+
+
+def test_cli_task_touch_any_on_oracle(tmp_path, capsys):
+    out = tmp_path / "res"
+    rc = main(["task", "touch-any", "--run", "oracle", "--n", "2", "--out", str(out), "--starts", "32"])
+    assert rc == 0
+    res = json.loads((out / "touch-any-n2-s0.json").read_text())
+    assert res["summary"]["ours"]["mean"] < 0.003 and len(res["rows"]) == 2
+    assert "Visual self-model" in (out / "touch-any-n2-s0.md").read_text()
+    # refuses to overwrite; bad input is one line
+    assert main(["task", "touch-any", "--run", "oracle", "--n", "2", "--out", str(out)]) != 0
+    assert main(["task", "avoid", "--run", str(tmp_path / "nope")]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("selfmodel: error: ") and "Traceback" not in "".join(err)
+
+
+def test_cli_ee_head(box_arm_run, capsys):
+    assert main(["ee-head", "--run", str(box_arm_run), "--steps", "50"]) == 0
+    assert "test EE error" in capsys.readouterr().out
