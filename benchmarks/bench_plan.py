@@ -8,6 +8,10 @@ import traceback
 from pathlib import Path
 
 SUBJECTS = ("fast", "paper", "oracle")
+PAPER_TASKS = 20
+"""The paper replica answers ~30x fewer SDF queries per second than `fast`: it runs the first
+20 of the same seeded tasks (and only the 0.8/0.2 weighting of touch-EE) to keep `make bench`
+within its time."""
 
 
 def _find_run(work: Path, preset: str) -> Path | None:
@@ -49,16 +53,18 @@ def run(quick: bool, work: Path) -> dict:
             except SelfModelError as e:
                 entry["ee_head"] = {"error": str(e)}
         subject = load_subject(run_dir)
+        n_s = min(n, PAPER_TASKS) if name == "paper" else n
+        entry["n"] = n_s
         for task, fn, kw in (
             ("touch_any", run_touch_any, {}),
-            ("touch_ee", run_touch_ee, {"sweep": sweep}),
+            ("touch_ee", run_touch_ee, {"sweep": ((0.8, 0.2),) if name == "paper" else sweep}),
             ("avoid", run_avoid, {"planner": "rrtconnect"}),
-            *((("avoid_rrtstar", run_avoid, {"planner": "rrtstar", "rules": ("min",)}),) if not quick else ()),
+            *((("avoid_rrtstar", run_avoid, {"planner": "rrtstar", "rules": ("min",)}),) if not quick and name != "paper" else ()),
         ):
             t0 = time.perf_counter()
-            print(f"[bench plan] {name} {task} ({n} tasks)", flush=True)
+            print(f"[bench plan] {name} {task} ({n_s} tasks)", flush=True)
             try:
-                out = fn(subject, n, seed, **kw)
+                out = fn(subject, n_s, seed, **kw)
                 for r in out.get("rules", {}).values():
                     r.pop("rows", None)  # keep the stored result small: summaries only
                 if task != "touch_ee":
@@ -105,7 +111,8 @@ def render(r: dict) -> str:
 
     hdr = "| Figure | " + " | ".join(names) + " | Paper | Target |"
     sep = "|---|" + "---|" * (len(names) + 2)
-    lines = [f"## Plan (wx200, {r['n']} seeded tasks each, the same for every model; true geometry)\n"]
+    counts = ", ".join(f"{k}: {S[k].get('n', r['n'])}" for k in names)
+    lines = [f"## Plan (wx200, the same seeded tasks for every model, scored in the true geometry; tasks: {counts})\n"]
     for n_ in r.get("notes", []):
         lines.append(f"_Note: {n_}._\n")
     # EE head

@@ -11,7 +11,10 @@ the home configuration q = 0 as the reference frame.
    by ``q`` moves any point as ``m_par + cos(q) m_perp + sin(q) (a x m_perp)``. Averaged over
    the other (independent, random) joints, the centroid of the clouds regressed on
    ``(1, sin q_j, cos q_j)`` gives coefficients ``A_sin, A_cos`` with
-   ``A_cos x A_sin = a |m_perp|^2``: the axis direction, in closed form. Joint ``j`` is
+   ``A_cos x A_sin = a |m_perp|^2``: the axis direction, in closed form. The regressors are
+   multiplied by the (1, sin, cos) of the next joints, so that the swing of the later links
+   (which averages to nothing for a roll joint) is kept: every product term gives a cross
+   product parallel to ``a``, and they are summed. Joint ``j`` is
    estimated in the frame where joints ``1 .. j-1`` are undone (each cloud's centroid is moved
    by the same rigid motion as its points).
 2. **Points on the axes, by alignment.** Undoing joint ``j`` about the right line makes the
@@ -48,6 +51,8 @@ class ChainInitConfig:
     """Voxel size of the alignment histograms, metres."""
     static_fraction: float = 0.3
     """A voxel occupied in at least this fraction of the poses holds an explained (static) part."""
+    interactions: int = 2
+    """Later joints whose (sin, cos) multiply joint j's in the centroid regression (0: joint j alone)."""
     search: tuple[tuple[float, int], ...] = ((0.2, 11), (0.04, 9), (0.01, 5))
     """Coarse-to-fine search of an axis' position: (half-width in metres, samples per side)."""
 
@@ -126,7 +131,7 @@ def estimate_chain(
     X = np.asarray(clouds_m, np.float64)
     Qs = np.asarray(cloud_joints_rad, np.float64)
     dof = Qc.shape[1]
-    if len(C) < 10 * dof or len(X) < 8:
+    if len(C) < 20 or len(X) < 8:
         raise SelfModelError(f"too few poses to estimate the kinematic chain ({len(C)} centroids, {len(X)} clouds)")
     vox = _Voxels(cfg.voxel_m)
     axes, points, strength = [], [], []
@@ -149,10 +154,18 @@ def estimate_chain(
     mask &= ~st
     for j in range(dof):
         q = Qc[:, j]
-        F = np.stack([np.ones_like(q), np.sin(q), np.cos(q)], 1)
+        # (1, sin q_j, cos q_j) times products of (1, sin, cos) of the next joints: the swing
+        # of the links after joint j, which averages out for a roll joint when they are ignored
+        g = [np.ones_like(q)]
+        for k in range(j + 1, min(j + 1 + cfg.interactions, dof)):
+            g = [a * b for a in g for b in (np.ones_like(q), np.sin(Qc[:, k]), np.cos(Qc[:, k]))]
+        G = len(g)
+        F = np.stack([b * h for b in (np.ones_like(q), np.sin(q), np.cos(q)) for h in g], 1)
+        if len(C) < 4 * F.shape[1]:
+            raise SelfModelError(f"too few poses ({len(C)}) to estimate the kinematic chain: at least {4 * F.shape[1]} are needed")
         A, *_ = np.linalg.lstsq(F, C, rcond=None)
-        a = np.cross(A[2], A[1])
-        amp = float(np.linalg.norm(A[2]))
+        a = sum(np.cross(A[2 * G + k], A[G + k]) for k in range(G))
+        amp = float(np.sqrt(sum(np.square(A[2 * G + k]).sum() for k in range(G))))
         if np.linalg.norm(a) < 1e-12:
             raise SelfModelError(f"joint {j} moves nothing the cameras see: its axis cannot be estimated")
         a = a / np.linalg.norm(a)

@@ -40,6 +40,7 @@ from .checkpoint import (
     write_run,
 )
 from .chain_init import ChainInitConfig
+from .distributed import Distributed
 from .samples import SampleConfig, pose_samples
 
 
@@ -176,14 +177,26 @@ def train(
     """Train a self-model on a dataset into the run folder ``out``; returns ``out``.
 
     ``init_from``: another run folder whose weights (and model config) start the training
-    instead of a fresh initialization (fine-tuning; see :mod:`selfmodel.damage.recover`)."""
+    instead of a fresh initialization (fine-tuning; see :mod:`selfmodel.damage.recover`).
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) it trains data-parallel; see
+    :mod:`selfmodel.train.distributed`."""
+    ds = Dataset(data)
+    out = Path(out)
+    dev = _device(cfg.device)
+    dist = Distributed.from_env(dev)
+    try:
+        return _train(ds, out, dev, dist, cfg, resume, overwrite, progress and dist.lead, init_from)
+    finally:
+        dist.close()
+
+
+def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool,
+           init_from) -> Path:
     from tqdm import tqdm
 
     from ..model.registry import build_model, model_config_for
 
-    ds = Dataset(data)
-    out = Path(out)
-    dev = _device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     norm = ds.normalizer
@@ -219,18 +232,19 @@ def train(
                 record["chain_init"] = old["chain_init"]
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
-        else:
+        elif dist.lead:
             for f in ("run.json", "weights.safetensors", CHECKPOINT, "metrics.jsonl", "eval.json", "eval.md"):
                 (out / f).unlink(missing_ok=True)
     elif out.exists() and any(out.iterdir()):
         raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
     elif resume:
         raise SelfModelError(f"nothing to resume: {out} holds no run")
-    else:
+    elif dist.lead:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise SelfModelError(f"cannot create run folder {out}: {e.strerror or e}") from None
+    dist.barrier()
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
@@ -265,7 +279,9 @@ def train(
             torch.as_tensor(norm.points_to_net(ds[first].points_m), dtype=torch.float32, device=dev),
             torch.as_tensor(norm.joints_to_net(ds[first].joints_rad), dtype=torch.float32, device=dev),
         )
-    write_run(out, record)
+    if dist.lead:
+        write_run(out, record)
+    stepper = dist.wrap(model)
 
     train_idx = np.asarray(split["train"])
     val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
@@ -275,10 +291,11 @@ def train(
         if cfg.max_poses and len(train_idx) > cfg.max_poses:
             pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
             fit_idx = train_idx[np.sort(pick)]
+        fit_idx = fit_idx[dist.rank :: dist.world]
         data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, progress)
         data_va = _FastData(ds, val_idx, norm, cfg.samples, cfg.seed + 1, False)
     else:
-        data_tr = _PaperData(ds, train_idx, norm)
+        data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)
     prep_s = time.perf_counter() - t_prep + float(record.get("chain_init", {}).get("seconds", 0.0))
 
@@ -306,15 +323,15 @@ def train(
     try:
         while True:
             spent = spent0 + (time.perf_counter() - t_start)
-            if total_steps is not None and step >= total_steps:
-                break
-            if total_steps is None and spent >= budget_s:
+            stop = step >= total_steps if total_steps is not None else spent >= budget_s
+            stop, spent = dist.agree(stop, spent)
+            if stop:
                 break
             frac = step / total_steps if total_steps else spent / budget_s
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
-            rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11, step]))
-            loss = _step(model, opt, data_tr, rng, cfg, norm, dev)
+            rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11, step] + ([dist.rank] if dist.world > 1 else [])))
+            loss = _step(stepper, opt, data_tr, rng, cfg, norm, dev)
             step += 1
             loss_ema = loss if loss_ema is None else 0.98 * loss_ema + 0.02 * loss
             now = time.perf_counter()
@@ -326,6 +343,8 @@ def train(
             if step % 20 == 0:
                 rate = (step - step0) / max(now - t_start, 1e-9)
                 bar.set_postfix(loss=f"{loss_ema:.4g}", steps_s=f"{rate:.1f}", refresh=False)
+            if not dist.lead:
+                continue
             if now - last_val >= cfg.val_every_s:
                 v = validate(model, data_va, cfg, norm, dev)
                 append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v})
@@ -340,11 +359,13 @@ def train(
     finally:
         bar.close()
     spent = spent0 + (time.perf_counter() - t_start)
-    v = validate(model, data_va, cfg, norm, dev)
-    append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
-    save()
-    record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s}
-    write_run(out, record)
+    if dist.lead:
+        v = validate(model, data_va, cfg, norm, dev)
+        append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
+        save()
+        record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s, "processes": dist.world}
+        write_run(out, record)
+    dist.barrier()
     return out
 
 
