@@ -103,7 +103,7 @@ def run(quick: bool, work: Path) -> dict:
     return _robot(work, data, minutes, 5 if quick else 10, 30.0 if quick else 180.0, "")
 
 
-KUKA_MINUTES = 8.0
+KUKA_MINUTES = 5.0
 """Training budget on kuka_iiwa (shorter than the wx200's 15 min, to keep `make bench` within about
 two hours on 2 cores)."""
 
@@ -172,4 +172,7 @@ def render(r: dict) -> str:
 
 
 def render_kuka(r: dict) -> str:
-    return "\n".join(_render_robot("kuka_iiwa (7 DoF): how it scales with DoF", r))
+    lines = _render_robot("kuka_iiwa (7 DoF): how it scales with DoF", r)
+    if r.get("conditions"):
+        lines.insert(1, f"_Conditions: {r['conditions']}_\n")
+    return "\n".join(lines)
