@@ -80,6 +80,20 @@ class ChainKinematics(nn.Module):
         a = torch.randn(dof, 3, generator=generator)
         self.axis_raw = nn.Parameter(a / a.norm(dim=-1, keepdim=True))
         self.point = nn.Parameter(0.05 * torch.randn(dof, 3, generator=generator))
+        # each joint turns by gain * q + offset: 1 and 0 for a healthy robot (kept fixed in
+        # training from scratch); fine-tuning on a changed body learns them (a stuck motor:
+        # gain 0, offset its angle; a shifted encoder: an offset)
+        self.angle_gain = nn.Parameter(torch.ones(dof))
+        self.angle_offset = nn.Parameter(torch.zeros(dof))
+        self._register_load_state_dict_pre_hook(self._fill_calibration)
+
+    def _fill_calibration(self, state_dict, prefix, *args, **kwargs) -> None:
+        """Weights saved before the gains existed load as a healthy robot (gain 1, offset 0)."""
+        state_dict.setdefault(prefix + "angle_gain", torch.ones(self.dof))
+        state_dict.setdefault(prefix + "angle_offset", torch.zeros(self.dof))
+
+    def calibration_parameters(self) -> list[nn.Parameter]:
+        return [self.angle_gain, self.angle_offset]
 
     @property
     def axis(self) -> torch.Tensor:
@@ -89,6 +103,7 @@ class ChainKinematics(nn.Module):
         """Part poses for joint angles (B, dof): rotations (B, K, 3, 3) and translations
         (B, K, 3) mapping part-frame points to the world, K = dof + 1 (part 0: identity)."""
         B = q_rad.shape[0]
+        q_rad = q_rad * self.angle_gain + self.angle_offset
         Rj = axis_angle_matrix(self.axis.expand(B, -1, -1), q_rad)  # (B, dof, 3, 3)
         p = self.point.expand(B, -1, -1)
         tj = p - (Rj @ p.unsqueeze(-1)).squeeze(-1)  # rotation about the line through p

@@ -82,6 +82,11 @@ class TrainConfig:
     """'cpu' or 'cuda' (when present)."""
     samples: SampleConfig = field(default_factory=SampleConfig)
     """fast: where training points are drawn."""
+    calibrate_joints: bool = False
+    """fast: also learn each joint's gain and offset (always on when fine-tuning from another
+    run, where a stuck motor or a shifted encoder shows up as gain 0 or an offset)."""
+    calibration_lr_scale: float = 20.0
+    """fast: learning-rate multiplier of the joint gains and offsets."""
     max_poses: int = 3000
     """fast: training targets are precomputed (before the budget starts) for at most this many
     training poses, a seeded subset of the split; 0: all of them."""
@@ -248,7 +253,15 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    calib = list(model.chain.calibration_parameters()) if hasattr(getattr(model, "chain", None), "calibration_parameters") else []
+    if calib and init_from is None and not cfg.calibrate_joints:
+        for p_ in calib:  # trust the joint encoders when learning from scratch
+            p_.requires_grad_(False)
+    calib_ids = {id(p_) for p_ in calib}
+    groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in calib_ids], "lr_scale": 1.0}]
+    if calib:
+        groups.append({"params": calib, "lr_scale": cfg.calibration_lr_scale})
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
     if resume and (out / CHECKPOINT).exists():
         tensors, meta = load_tensors_with_metadata(out / CHECKPOINT)
@@ -329,7 +342,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 break
             frac = step / total_steps if total_steps else spent / budget_s
             for g in opt.param_groups:
-                g["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+                g["lr"] = g.get("lr_scale", 1.0) * cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
             rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11, step] + ([dist.rank] if dist.world > 1 else [])))
             loss = _step(stepper, opt, data_tr, rng, cfg, norm, dev)
             step += 1
