@@ -132,9 +132,40 @@ def _renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tup
                              R.save_png(out / "interpolation.png", img)))
             except SelfModelError as e:
                 missing.append(f"interpolation render of {run.name}: {e}")
+            avoid = _first_avoid_answer(run)
+            if avoid is not None:
+                try:
+                    task, path, box = avoid
+                    img = R.render_task(robot, path[-1], target=(task["center_m"], task["radius_m"]),
+                                        obstacle=(box["center_m"], box["size_m"]), trajectory=path, model=model,
+                                        views=("iso",), size=size, resolution=min(resolution, 80), renderer=rr)
+                    made.append(("Reaching the target around the obstacle: answer (true body, belief) and the "
+                                 "planned trajectory (Fig. 7A)", R.save_png(out / "task_avoid.png", img)))
+                except SelfModelError as e:
+                    missing.append(f"task render of {run.name}: {e}")
     finally:
         robot.close()
     return made, missing
+
+
+def _first_avoid_answer(run: Path):
+    """(task, dense joint path (T, dof), obstacle box) of the first proposed plan in
+    RUN/tasks/avoid-*.json, or None."""
+    import json
+
+    for f in sorted((run / "tasks").glob("avoid-*.json")):
+        try:
+            res = json.loads(f.read_text())
+            for rule in res.get("rules", {}).values():
+                for row in rule.get("rows", []):
+                    if row.get("status") == "proposed" and row.get("path_rad"):
+                        way = np.asarray(row["path_rad"], dtype=np.float64)
+                        dense = np.concatenate([np.linspace(a, b, 8, endpoint=False) for a, b in zip(way[:-1], way[1:])]
+                                               + [way[-1:]]) if len(way) > 1 else way
+                        return row["task"], dense, res["obstacle"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return None
 
 
 _CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
