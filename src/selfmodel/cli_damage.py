@@ -7,7 +7,11 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
+import tyro
+
+from .damage.experiment import ExperimentConfig
 from .errors import SelfModelError
 
 
@@ -149,36 +153,18 @@ class DamageExperiment:
     """Run folder of the intact self-model (its dataset gives the robot, rig and intact reference)."""
     out: Path | None = None
     """Output folder (default: RUN-damage next to the run); finished collections are reused."""
-    cases: tuple[str, ...] = ("stuck:elbow:90", "stick:0.15:0.01")
-    """Damage cases, as collect's --damage."""
-    observations: int = 5
-    """Observations diagnosed per case."""
-    train_observations: int = 50
-    """New observations to adapt on (the paper: 50)."""
-    epochs: int = 100
-    """Adaptation epochs (the paper: 100)."""
-    report_every: int = 10
-    """Epochs between measurements (the paper: 10)."""
-    eval_poses: int = 5
-    """Held-out poses measuring the belief."""
-    resolution: int = 128
-    """Marching-cubes resolution of the belief meshes."""
-    no_adapt: bool = False
-    """Skip the recovery step."""
-    workers: int = 1
-    """Collection worker processes."""
+    experiment: Annotated[ExperimentConfig, tyro.conf.OmitArgPrefixes] = ExperimentConfig()
+    """The cases, observation counts and adaptation settings (flags without a prefix)."""
     json: bool = False
     """Print JSON instead of Markdown."""
     quiet: bool = False
     """No progress bars and no log lines."""
 
     def execute(self) -> None:
-        from .damage.experiment import ExperimentConfig, experiment_text, run_experiment
+        from .damage.experiment import experiment_text, run_experiment
 
         out = self.out or self.run.parent / f"{self.run.name}-damage"
-        cfg = ExperimentConfig(cases=self.cases, observations=self.observations, train_observations=self.train_observations,
-                               epochs=self.epochs, report_every=self.report_every, eval_poses=self.eval_poses,
-                               resolution=self.resolution, workers=self.workers, adapt=not self.no_adapt)
+        cfg = self.experiment
         log = (lambda s: None) if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
         res = run_experiment(self.run, out, cfg, progress=not self.quiet and not self.json, log=log)
         if self.json:
