@@ -61,6 +61,58 @@ def _snapshot_curve(run: Path, data: Path, poses: int) -> list[dict]:
     return rows
 
 
+def true_chain(robot) -> tuple[np.ndarray, np.ndarray]:
+    """The URDF's joint axes (dof, 3) and a point on each (dof, 3), world frame at q = 0, from
+    PyBullet (ground truth for scoring the learned chain only)."""
+    import pybullet as pb
+
+    robot.set_joints(np.zeros(robot.dof))
+    axes, points = {}, {}
+    for i in range(pb.getNumJoints(robot.body_id, physicsClientId=robot.client_id)):
+        info = pb.getJointInfo(robot.body_id, i, physicsClientId=robot.client_id)
+        name = info[1].decode()
+        if name in robot.joint_names:
+            ls = pb.getLinkState(robot.body_id, i, computeForwardKinematics=True, physicsClientId=robot.client_id)
+            R = np.array(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+            axes[name], points[name] = R @ np.asarray(info[13]), np.asarray(ls[4])
+    return np.array([axes[n] for n in robot.joint_names]), np.array([points[n] for n in robot.joint_names])
+
+
+def chain_errors(axes, points_m, true_axes, true_points_m) -> dict:
+    """Per joint: angle (deg) between the axis lines and distance (mm) from the true joint
+    origin to the estimated line."""
+    a = np.asarray(axes, float)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    cos = np.abs(np.sum(a * true_axes, 1)).clip(0, 1)
+    v = true_points_m - np.asarray(points_m, float)
+    dist = np.linalg.norm(v - a * np.sum(v * a, 1, keepdims=True), axis=1)
+    return {"axis_deg": np.degrees(np.arccos(cos)).round(2).tolist(), "line_mm": (dist * 1e3).round(1).tolist()}
+
+
+def chain_report(run_dir: Path) -> dict | None:
+    """The fast run's chain, estimated before training and learned, against the URDF's."""
+    import torch
+
+    from selfmodel.query.learned import LearnedSelfModel
+    from selfmodel.robots import load_robot, spec_from_record
+
+    rec = json.loads((run_dir / "run.json").read_text())
+    est = rec.get("chain_init") or None
+    model = LearnedSelfModel.load(run_dir)
+    chain = getattr(model.net, "chain", None)
+    if not est or "axes" not in est or chain is None:
+        return None
+    robot = load_robot(spec_from_record(rec["robot"]))
+    try:
+        ta, tp = true_chain(robot)
+    finally:
+        robot.close()
+    with torch.no_grad():
+        la = chain.axis.detach().cpu().numpy().astype(np.float64)
+        lp = model.normalizer.points_to_world(chain.point.detach().cpu().numpy().astype(np.float64))
+    return {"estimate": chain_errors(est["axes"], est["points_m"], ta, tp), "learned": chain_errors(la, lp, ta, tp)}
+
+
 def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: float, tag: str) -> dict:
     """Train fast and paper side by side (two processes, one thread each), then evaluate."""
     import multiprocessing as mp
@@ -92,6 +144,8 @@ def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: floa
             "queries_per_s": _query_rate(model),
             "curve": _snapshot_curve(out, data, 3),
         }
+        if preset == "fast":
+            res["presets"][preset]["chain_vs_urdf"] = chain_report(out)
     return res
 
 
@@ -103,9 +157,8 @@ def run(quick: bool, work: Path) -> dict:
     return _robot(work, data, minutes, 5 if quick else 10, 30.0 if quick else 180.0, "")
 
 
-KUKA_MINUTES = 5.0
-"""Training budget on kuka_iiwa (shorter than the wx200's 15 min, to keep `make bench` within about
-two hours on 2 cores)."""
+KUKA_MINUTES = 15.0
+"""Training budget on kuka_iiwa: the wx200's 15 min, so that the two robots compare like for like."""
 
 
 def run_kuka(quick: bool, work: Path) -> dict:
@@ -151,6 +204,20 @@ def _render_robot(name: str, r: dict) -> list[str]:
         f"| Training steps in the budget | {fs['step']:,} | {ps['step']:,} | paper: 2,000 epochs, about a day on a GPU |",
         f"| Preparation before the budget (s) | {fs.get('prep_seconds', 0):.0f} (targets + chain estimate {P['fast'].get('chain_init_s') or 0:.0f}) | {ps.get('prep_seconds', 0):.0f} | — |",
         "",
+    ]
+    cv = P["fast"].get("chain_vs_urdf")
+    if cv:
+        lines += [
+            "The fast model's kinematic chain against the URDF's (scored with the URDF; the model never sees it): "
+            "per joint, the angle between the axes (deg) and the distance from the true joint origin to the axis line (mm).",
+            "",
+            "| joint | " + " | ".join(str(j + 1) for j in range(len(cv["estimate"]["axis_deg"]))) + " |",
+            "|---|" + "---|" * len(cv["estimate"]["axis_deg"]),
+            "| estimate before training, deg / mm | " + " | ".join(f"{a:.1f} / {d:.0f}" for a, d in zip(cv["estimate"]["axis_deg"], cv["estimate"]["line_mm"])) + " |",
+            "| learned, deg / mm | " + " | ".join(f"{a:.2f} / {d:.1f}" for a, d in zip(cv["learned"]["axis_deg"], cv["learned"]["line_mm"])) + " |",
+            "",
+        ]
+    lines += [
         "Learning curve: Chamfer-L1 to the true mesh (mm) of weight snapshots, first 3 test poses, 128^3 meshes:",
         "",
         "| minutes | " + " | ".join(f"{c['minutes']:.1f}" for c in P["fast"]["curve"]) + " |",
@@ -159,6 +226,8 @@ def _render_robot(name: str, r: dict) -> list[str]:
         "| paper | " + " | ".join(f"{c['chamfer_true_mm']:.1f}" for c in P["paper"]["curve"]) + " |",
         "",
     ]
+    if r.get("notes"):
+        lines += ["Notes: " + "; ".join(r["notes"]) + ".", ""]
     return lines
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -248,7 +249,8 @@ class Train:
     resume: bool = False
     """Continue a killed or finished run (up to the new budget)."""
     overwrite: bool = False
-    """Replace an existing run at --out."""
+    """Replace an existing run at --out, with everything derived from its weights (EE heads,
+    eval, tasks/, figures/)."""
     device: str | None = None
     """'cpu' (default) or 'cuda'."""
     quiet: bool = False
@@ -341,7 +343,8 @@ class Interpolate:
 class Demo:
     """The tour on the built-in arm, end to end: collect a dataset, train the fast self-model,
     evaluate it against the true geometry and the baselines, train its end-effector head, run
-    the three planning tasks, diagnose one damage case, and write report.html."""
+    the three planning tasks, diagnose one damage case and recover from it by training on 50 new
+    observations, and write report.html."""
 
     out: Path = Path("runs/demo")
     """Demo folder (reused: finished steps are not repeated)."""
@@ -357,15 +360,18 @@ class Demo:
     """Planning tasks of each kind (the benchmark runs 100)."""
     damage: str = "stuck:elbow:90"
     """The damage case to diagnose ('stuck:JOINT:DEG' or 'stick:LENGTH:RADIUS')."""
+    recover: bool = True
+    """Recover from the damage: continue training on 50 new observations (about 1.5 min; off in --quick)."""
     quick: bool = False
-    """A first look in about 3 minutes: 300 poses, 1 minute of training, 3 tasks of each kind,
-    lower accuracy (labelled so in the report)."""
+    """A first look in under 3 minutes: 300 poses, 1 minute of training, 3 tasks of each kind, no
+    recovery step, lower accuracy (labelled so in the report)."""
 
     def execute(self) -> None:
         from .cli_tasks import EEHead, Task
         from .collect.damage import Damage
         from .damage.diagnose import diagnose
         from .damage.experiment import _slug, collect_case
+        from .damage.recover import AdaptConfig, adapt, poses_for_train_count
         from .data.collect_job import collect_dataset, rig_for
         from .data.format import atomic_write_json
         from .query.evaluate import EvalConfig, evaluate, markdown_table
@@ -375,12 +381,18 @@ class Demo:
         from .train.checkpoint import read_run
         from .viz.report import write_report
 
+        t_start = time.perf_counter()
+
+        def say(text: str) -> None:
+            el = int(time.perf_counter() - t_start)
+            print(f"{text}  [{el // 60}:{el % 60:02d} elapsed]", flush=True)
+
         poses, minutes, n_tasks, n_eval = self.poses, self.minutes, self.tasks, self.eval_poses
         if self.quick:
             poses, minutes, n_tasks, n_eval = min(poses, 300), 1.0, 3, 2
         robot = load_robot("wx200")
         data = self.out / "data"
-        print(f"[demo 1/6] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
+        say(f"[demo 1/7] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
         resume = (data / "dataset.json").exists()
         ds = collect_dataset(data, robot, poses, rig=rig_for(robot), workers=self.workers, resume=resume)
         _print_summary(ds.summary())
@@ -389,22 +401,22 @@ class Demo:
         cfg = preset_config("fast", minutes=minutes)
         done = (run / "run.json").exists() and read_run(run)["status"].get("done")
         if done:
-            print(f"[demo 2/6] reusing the trained model in {run}")
+            say(f"[demo 2/7] reusing the trained model in {run}")
         else:
-            print(f"[demo 2/6] training the fast self-model for {minutes:g} min (joint angles + clouds only)")
+            say(f"[demo 2/7] training the fast self-model for {minutes:g} min (joint angles + clouds only)")
             train(data, run, cfg, resume=(run / "run.json").exists())
-        print(f"[demo 3/6] evaluating on {n_eval} test poses (belief meshes vs the true robot and the baselines)")
+        say(f"[demo 3/7] evaluating on {n_eval} test poses (belief meshes vs the true robot and the baselines)")
         res = evaluate(run, data, EvalConfig(poses=n_eval))
         print(markdown_table(res))
-        print("[demo 4/6] training the end-effector head on the frozen kinematic branch, and the from-scratch baseline")
+        say("[demo 4/7] training the end-effector head on the frozen kinematic branch, and the from-scratch baseline")
         if not (run / "ee_head.safetensors").exists():
             EEHead(run=run).execute()
         if not (run / "ee_scratch.safetensors").exists():
             EEHead(run=run, scratch=True).execute()
-        print(f"[demo 5/6] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
+        say(f"[demo 5/7] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
         for kind in ("touch-any", "touch-ee", "avoid"):
             Task(kind=kind, run=str(run), n=n_tasks, overwrite=True).execute()
-        print(f"[demo 6/6] damage: the robot is changed ({self.damage}); the self-model notices and says what changed")
+        say(f"[demo 6/7] damage: the robot is changed ({self.damage}); the self-model notices and says what changed")
         dmg = Damage.parse(self.damage)
         obs = self.out / f"observed-{_slug(self.damage)}"
         collect_case(ds, dmg, obs, 5, seed=1)
@@ -413,6 +425,20 @@ class Demo:
         print(diag.text())
         (run.parent / f"{run.name}-damage").mkdir(exist_ok=True)
         atomic_write_json(run.parent / f"{run.name}-damage" / "diagnosis.json", {**record, "quick": self.quick})
+        if self.recover and not self.quick:
+            adapted = run.parent / f"{run.name}-damage" / "adapted"
+            if (adapted / "adapt.json").exists():
+                say(f"[demo 7/7] reusing the recovered model in {adapted}")
+            else:
+                say("[demo 7/7] recovery: continued training on 50 new observations of the changed robot")
+                new = collect_case(ds, dmg, self.out / f"observed-{_slug(self.damage)}-50", poses_for_train_count(50, 1000), seed=1000,
+                                  workers=self.workers)
+                res_a = adapt(run, new.path, adapted, AdaptConfig(epochs=100, report_every=25, eval_poses=3, resolution=96),
+                              eval_data=obs, overwrite=adapted.exists(), progress=True)
+                print(f"belief error on the changed robot: {res_a['before_m'] * 1e3:.1f} mm before, "
+                      f"{res_a['after_m'] * 1e3:.1f} mm after ({res_a['train_seconds']:.0f} s of training)")
+        else:
+            say("[demo 7/7] recovery skipped" + (" (--quick)" if self.quick else ""))
         report = write_report(self.out)
         label = " (quick: lower accuracy than the full demo)" if self.quick else ""
         print(f"[demo] done{label}: report {report.resolve()}")

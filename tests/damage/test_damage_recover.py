@@ -79,3 +79,29 @@ def test_poses_for_exact_train_count():
     for n in (5, 50):
         p = poses_for_train_count(n, seed=3)
         assert len(make_split(p, 3)["train"]) == n and len(make_split(p - 1, 3)["train"]) < n
+
+
+def test_report_draws_original_updated_and_true_body(box_arm_run, box_stick_data, tmp_path):
+    """A run adapted into RUN-damage/<name>/ (the demo's layout) gets Fig. 8B and its recovery
+    curve in report.html."""
+    import re
+    import shutil
+
+    import torch
+
+    from selfmodel.viz.report import write_report
+
+    torch.set_num_threads(1)
+    new, ev = box_stick_data
+    root = tmp_path / "demo"
+    run = root / "run"
+    shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns("eval.*", "figures", "report.html"))
+    cfg = AdaptConfig(epochs=4, report_every=4, eval_poses=1, resolution=32, chamfer_samples=2000)
+    adapt(run, new, root / "run-damage" / "adapted", cfg, eval_data=ev, progress=False)
+    html = write_report(root, renders=True, resolution=32).read_text()
+    links = set(re.findall(r"(?:src|href)='([^']+)'", html))
+    assert "figures/run/damage_belief_0.png" in links and "Fig. 8B" in html
+    assert "figures/run/damage_recovery.png" in links
+    for link in links:
+        assert (root / link).exists()
+    assert not (root / "figures" / "adapted").exists()  # the adapted run is not reported as an intact one

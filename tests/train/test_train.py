@@ -98,5 +98,13 @@ def test_refuses_existing_run_and_bad_numbers(box_arm_dataset, tmp_path):
     run = train(box_arm_dataset, tmp_path / "r", _cfg(steps=2), progress=False)
     with pytest.raises(SelfModelError, match="already exists"):
         train(box_arm_dataset, run, _cfg(steps=2), progress=False)
+    # --overwrite replaces the run with what was derived from its weights; other files stay
+    (run / "ee_head.safetensors").write_bytes(b"stale")
+    (run / "tasks").mkdir()
+    (run / "tasks" / "avoid-seed0-n10.json").write_text("{}")
+    (run / "notes.txt").write_text("mine")
+    train(box_arm_dataset, run, _cfg(steps=2), overwrite=True, progress=False)
+    assert not (run / "ee_head.safetensors").exists() and not (run / "tasks").exists()
+    assert (run / "notes.txt").read_text() == "mine" and (run / "weights.safetensors").exists()
     assert main(["train", "--data", str(box_arm_dataset), "--out", str(tmp_path / "x"), "--minutes", "-1"]) == 2
     assert main(["train", "--data", str(tmp_path / "nodata"), "--out", str(tmp_path / "y")]) == 2

@@ -286,7 +286,9 @@ class FastSDFNet(nn.Module):
         self.chain.axis_raw.copy_(torch.as_tensor(est.axes, **f32))
         self.chain.point.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.points_m)), **f32))
         self.shapes.bound_center.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.part_centres_m)), **f32)[:, None])
-        r = normalizer.distance_to_net(np.maximum(np.asarray(est.part_radii_m), 0.01))
+        radii = np.asarray(est.part_radii_m)
+        # a part that explains no points (an invisible joint) starts as a 1 mm ball
+        r = normalizer.distance_to_net(np.where(radii > 0, np.maximum(radii, 0.01), 0.001))
         self.shapes.bound_log_radius.copy_(torch.log(torch.as_tensor(r, **f32))[:, None])
 
     @torch.no_grad()

@@ -212,6 +212,24 @@ class CollisionChecker:
         ends = np.cumsum([len(s) for s in states])
         return np.array([ok[e - len(s) : e].all() for s, e in zip(states, ends)])
 
+    def first_valid_motion(self, q_from, q_to, coarse: int = 8) -> int | None:
+        """Index of the first of the edges ``q_from`` -> ``q_to[i]`` (i in order) that is free,
+        or None: every edge is first checked at ``coarse`` times the resolution (one batch;
+        a blocked edge is usually blocked over a stretch), then the survivors in order at
+        full resolution, one call each, up to the first free one."""
+        a = self._check(q_from)[0]
+        goals = self._check(q_to)
+        res = self.resolution_rad
+        try:
+            self.resolution_rad = res * max(int(coarse), 1)
+            maybe = self.motions_valid([(a, g) for g in goals])
+        finally:
+            self.resolution_rad = res
+        for i in np.flatnonzero(maybe):
+            if self.motion_valid(a, goals[i]):
+                return int(i)
+        return None
+
     def path_valid(self, path_rad) -> bool:
         path = self._check(path_rad)
         if len(path) == 1:
@@ -302,14 +320,15 @@ def plan(
     goal_bias: float = 0.2,
 ) -> PlanResult:
     """Plan a collision-free joint path from ``q_start`` to ``q_goal`` with OMPL, the self-model
-    as the collision checker.
+    as the collision checker. ``q_goal``: one goal (dof,) or several (G, dof), any of which
+    will do (OMPL's GoalStates: RRTConnect grows a tree from each; the path ends at one of them).
 
     ``planner``: ``"rrtstar"`` (the paper's; stops at its first solution unless
     ``rrtstar_full_time``) or ``"rrtconnect"``; ``simplify`` runs OMPL's path simplifier
     (shortcutting, with the same batched edge checks). RRT*'s goal bias is raised from OMPL's
     0.05 to ``goal_bias`` (it has no greedy connection step, and every edge costs a model call). A start in collision raises
-    :class:`SelfModelError`; a goal in collision gives status 'invalid_goal'; no path within
-    ``time_limit_s`` gives 'timeout'.
+    :class:`SelfModelError`; goals in collision are dropped ('invalid_goal' when none is
+    left); no path within ``time_limit_s`` gives 'timeout'.
     """
     ob, og, ou = _ompl()
     if planner not in PLANNERS:
@@ -317,7 +336,7 @@ def plan(
     if not (math.isfinite(time_limit_s) and time_limit_s > 0):
         raise SelfModelError(f"the planning time limit must be positive; got {time_limit_s!r}")
     qs = checker._check(q_start)[0]
-    qg = checker._check(q_goal)[0]
+    qg_all = checker._check(q_goal)
     t0 = time.perf_counter()
     calls0, states0 = checker.model_calls, checker.states_checked
     if not checker.valid(qs)[0]:
@@ -328,8 +347,11 @@ def plan(
         return PlanResult(status, path, time.perf_counter() - t0, planner, simplified,
                           checker.model_calls - calls0, checker.states_checked - states0, length, checker.describe())
 
-    if not checker.valid(qg)[0]:
+    qg_all = qg_all[checker.valid(qg_all)]
+    if len(qg_all) == 0:
         return result("invalid_goal", None)
+    if len(qg_all) == 1 and checker.motion_valid(qs, qg_all[0]):
+        return result("exact", np.stack([qs, qg_all[0]]), simplify)  # the straight edge is free: nothing to plan
     ou.setLogLevel(ou.LOG_NONE)
     if seed is not None:
         ou.RNG.setSeed(int(seed) + 1)  # OMPL refuses seed 0
@@ -344,11 +366,17 @@ def plan(
     checker.attach(si)
     si.setup()
     ss = og.SimpleSetup(si)
-    start, goal = si.allocState(), si.allocState()
+    start = si.allocState()
     for i in range(dof):
         start[i] = float(qs[i])
-        goal[i] = float(qg[i])
-    ss.setStartAndGoalStates(start, goal)
+    ss.setStartState(start)
+    goals = ob.GoalStates(si)
+    for qg in qg_all:
+        g = si.allocState()
+        for i in range(dof):
+            g[i] = float(qg[i])
+        goals.addState(g)
+    ss.setGoal(goals)
     if planner == "rrtstar":
         p = og.RRTstar(si)
         p.setGoalBias(goal_bias)
@@ -366,11 +394,13 @@ def plan(
     if not ss.haveExactSolutionPath():
         return result("timeout", None)
     simplified = False
-    if simplify:
-        left = time_limit_s - (time.perf_counter() - t0)
-        ss.simplifySolution(max(min(left, 0.5 * time_limit_s), 0.05))
-        simplified = True
     path = ss.getSolutionPath()
+    if simplify:
+        # shortcutting only: OMPL's simplifySolution would also spend the time looking for a
+        # better goal among several
+        left = time_limit_s - (time.perf_counter() - t0)
+        og.PathSimplifier(si).simplify(path, max(min(left, 0.5 * time_limit_s), 0.05))
+        simplified = True
     wp = np.array([_to_np(path.getState(i), dof) for i in range(path.getStateCount())])
     del status
     if not checker.path_valid(wp):  # the validator saw every edge; this guards against planner quirks
@@ -414,17 +444,23 @@ def avoid(
     time_limit_s: float = 2.0,
     simplify: bool = True,
     seed: int | None = 0,
-    max_goals: int = 8,
+    max_goals: int = 16,
     goal_tolerance_m: float = 0.001,
+    min_goals: int = 8,
 ) -> AvoidResult:
     """The paper's task 4: collision-free goals from the touch-EE search, then an OMPL
     trajectory from ``q_start`` (default the home pose) to one of them.
 
-    The goal candidates are the final joint sets of the search that the model believes touch
-    the sphere (predicted EE distance within ``goal_tolerance_m``, else within the search's
-    tolerance) and the checker accepts; the
-    ``max_goals`` nearest the start in joint space are tried, those whose straight edge from
-    the start is free first (one batched check), until one is planned or the time is up."""
+    The goal candidates are the final joint sets of the search that the checker accepts and
+    the model believes touch the sphere: first those within ``goal_tolerance_m``, then (when
+    no path reaches them in half the time) all within the search's tolerance; of each set the
+    ``max_goals`` nearest the start in joint space. If the straight edge from the start to one
+    of them is free (one batched check), that is the trajectory; otherwise one OMPL problem
+    takes all of them as goals, and the path ends at whichever it reaches first. The goal
+    search stops early (see :class:`~selfmodel.tasks.touch.TouchOptions`) only once
+    ``min_goals`` collision-free starts are within ``goal_tolerance_m``."""
+    from dataclasses import replace
+
     from .problems import home_pose
     from .touch import TouchOptions, touch
 
@@ -433,31 +469,42 @@ def avoid(
     if not checker.valid(qs)[0]:
         raise SelfModelError("the obstacle overlaps the robot at the start pose or its base (per the self-model)")
     topt = touch_options or TouchOptions()
+    search = topt if topt.early_stop_m <= 0 else replace(
+        topt, early_stop_m=max(topt.early_stop_m, goal_tolerance_m), early_stop_count=max(topt.early_stop_count, int(min_goals)))
     goal = touch(model, center_m, radius_m, ee=ee, lambda_ee=lambda_ee, lambda_sdf=lambda_sdf,
-                 options=topt, limits=(checker.lower, checker.upper), feasible=checker.valid)
+                 options=search, limits=(checker.lower, checker.upper), feasible=checker.valid)
     if goal.status != "touched":
         return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0)
-    # goals: every start the model believes touches and the checker accepts, those with a free
-    # straight edge from the start first, then by joint distance from the start
-    close = np.abs(goal.candidates_predicted_m) <= min(goal_tolerance_m, topt.tolerance_m)
-    if not (close & goal.candidates_feasible).any():
-        close = np.abs(goal.candidates_predicted_m) <= topt.tolerance_m
-    ok = goal.candidates_feasible & close
-    cands = goal.candidates_q_rad[ok]
-    cands = cands[np.argsort(np.linalg.norm(cands - qs, axis=1), kind="stable")][:max_goals]
-    straight = checker.motions_valid([(qs, g) for g in cands])
-    cands = np.concatenate([cands[straight], cands[~straight]])
+    # goals: the search's final joint sets that the checker accepts and the model believes
+    # touch the sphere: first the tight ones (within goal_tolerance_m), then, if no path reaches
+    # them in half the time, every one within the search's tolerance
+    feasible = goal.candidates_feasible
+    pred = np.abs(goal.candidates_predicted_m)
+    tight = feasible & (pred <= min(goal_tolerance_m, topt.tolerance_m))
+    loose = feasible & (pred <= topt.tolerance_m)
+    stages = [m for m in (tight, loose) if m.any()]
+    if len(stages) == 2 and not (loose & ~tight).any():
+        stages = stages[:1]
     pr = None
-    for k, qg in enumerate(cands):
+    for k, sel in enumerate(stages):
+        cands = goal.candidates_q_rad[sel]
+        cands = cands[np.argsort(np.linalg.norm(cands - qs, axis=1), kind="stable")][:max_goals]
         left = time_limit_s - (time.perf_counter() - t0)
         if k > 0 and left <= 0.05 * time_limit_s:
             break
-        pr = plan(checker, qs, qg, planner=planner, time_limit_s=max(left, 0.2 * time_limit_s),
+        budget = left if k == len(stages) - 1 else 0.5 * left
+        free = checker.first_valid_motion(qs, cands)
+        # a free straight edge is the trajectory; otherwise one OMPL problem with every
+        # candidate as a goal, ending at whichever it reaches first
+        target = cands if free is None else cands[free]
+        pr = plan(checker, qs, target, planner=planner, time_limit_s=max(budget, 0.1 * time_limit_s),
                   simplify=simplify, seed=seed)
         if pr.status == "exact":
-            goal.q_rad = qg
-            goal.predicted_distance_m = float(goal.candidates_predicted_m[ok][np.argmin(
-                np.linalg.norm(goal.candidates_q_rad[ok] - qg, axis=1))])
+            j = int(np.argmin(np.linalg.norm(goal.candidates_q_rad - pr.path_rad[-1], axis=1)))
+            goal.q_rad = goal.candidates_q_rad[j]
+            goal.predicted_distance_m = float(goal.candidates_predicted_m[j])
             break
+    if pr is None:
+        return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0)
     status = "proposed" if pr.status == "exact" else pr.status
     return AvoidResult(status, pr.path_rad, goal, pr, time.perf_counter() - t0)

@@ -19,7 +19,8 @@ the predicted EE point to the sphere's surface. Touch-any is ``lambda_EE = 0, la
 After every step the joints are clamped to the joint limits (the paper clamps to [-pi, pi]).
 The learning rate decays on a cosine from ``lr`` to ``lr / 50``; the loop stops early once the
 best start's predicted distance is below ``early_stop_m`` (with ``feasible``: once one of the
-eight best starts that close passes the test).
+eight best starts that close passes the test; with ``early_stop_count`` n > 1, once n starts are
+that close and pass).
 
 Every start keeps the best joints it visited. The answer is the start with the lowest objective (touch-EE: the lowest predicted EE distance;
 on the wx200 the EE point is the centre of the palm, so the fingers straddle a touched sphere
@@ -62,11 +63,14 @@ class TouchOptions:
     """Predicted distance above which the answer is reported 'unreachable'."""
     early_stop_m: float = 2e-4
     """Stop once the best start's predicted distance is below this (checked every 10 steps); 0: never."""
+    early_stop_count: int = 1
+    """... once this many starts are that close (and, with ``feasible``, pass the test): the
+    avoid task asks for several, as goals for its planner."""
     seed: int = 0
     """Seed of the initial joint sets."""
 
     def __post_init__(self) -> None:
-        for name in ("starts", "iterations", "points"):
+        for name in ("starts", "iterations", "points", "early_stop_count"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise SelfModelError(f"touch option {name} must be a positive integer; got {v!r}")
@@ -228,13 +232,16 @@ def touch(
             break
         if o.early_stop_m > 0 and it % 10 == 0:
             with torch.no_grad():
+                need = o.early_stop_count
                 if feasible is None:
-                    if float(best_pred[torch.argmin(best_key)].abs()) < o.early_stop_m:
+                    if need == 1 and float(best_pred[torch.argmin(best_key)].abs()) < o.early_stop_m:
                         break
-                else:  # the few best that are close enough, if one of them passes the test
+                    if need > 1 and int((best_pred.abs() < o.early_stop_m).sum()) >= need:
+                        break
+                else:  # the few best that are close enough, if (need of) them pass the test
                     close = torch.nonzero(best_pred.abs() < o.early_stop_m).flatten()
-                    close = close[torch.argsort(best_key[close])][:8].cpu().numpy()
-                    if len(close) and bool(np.asarray(feasible(best_q.cpu().double().numpy()[close])).any()):
+                    close = close[torch.argsort(best_key[close])][: max(8, 2 * need)].cpu().numpy()
+                    if len(close) >= need and int(np.asarray(feasible(best_q.cpu().double().numpy()[close])).sum()) >= need:
                         break
         for g in opt.param_groups:
             g["lr"] = o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations)))

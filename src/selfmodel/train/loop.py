@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -238,8 +239,14 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
         elif dist.lead:
-            for f in ("run.json", "weights.safetensors", CHECKPOINT, "metrics.jsonl", "eval.json", "eval.md"):
+            # the run and everything derived from its old weights (EE heads, evaluations, task
+            # results, figures): --overwrite replaces the run as a whole
+            for f in ("run.json", "weights.safetensors", CHECKPOINT, "metrics.jsonl", "eval.json", "eval.md",
+                      "ee_head.safetensors", "ee_head.json", "ee_scratch.safetensors", "report.html"):
                 (out / f).unlink(missing_ok=True)
+            for d in ("snapshots", "tasks", "figures"):
+                if (out / d).is_dir():
+                    shutil.rmtree(out / d)
     elif out.exists() and any(out.iterdir()):
         raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
     elif resume:

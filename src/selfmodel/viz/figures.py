@@ -152,13 +152,14 @@ DAMAGE_PATTERNS = ("*damage*.json", "*diagnos*.json", "*adapt*.json", "*recover*
 
 
 def damage_files(run_dir: Path) -> list[Path]:
-    """Damage JSON of a run: inside it, and ``experiment.json`` etc. of the sibling ``RUN-damage``
-    folder that ``selfmodel damage-experiment`` writes by default."""
+    """Damage JSON of a run: inside it, ``experiment.json`` etc. of the sibling ``RUN-damage``
+    folder that ``selfmodel damage-experiment`` writes by default, and the ``adapt.json`` of runs
+    adapted into its subfolders (the demo's)."""
     run_dir = Path(run_dir)
     files = find_json(run_dir, DAMAGE_FOLDERS, DAMAGE_PATTERNS)
     sib = run_dir.parent / f"{run_dir.name}-damage"
     if sib.is_dir():
-        files += [p for p in sorted(sib.glob("*.json")) if p not in files]
+        files += [p for p in sorted(sib.glob("*.json")) + sorted(sib.glob("*/adapt.json")) if p not in files]
     return files
 
 

@@ -148,6 +148,47 @@ def _renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tup
     return made, missing
 
 
+def adapted_runs(run: Path) -> list[Path]:
+    """Runs adapted from ``run`` to a changed robot: ``RUN-damage/*/adapt.json`` (the demo's)."""
+    sib = run.parent / f"{run.name}-damage"
+    return sorted(p.parent for p in sib.glob("*/adapt.json")) if sib.is_dir() else []
+
+
+def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tuple[list[tuple[str, Path]], list[str]]:
+    """Fig. 8B for each run adapted from ``run``: the original belief, the updated belief and the
+    changed robot's true body at a held-out commanded pose."""
+    import json
+
+    from ..collect.damage import damage_of_manifest, damaged_robot
+    from ..data import Dataset
+    from ..query.learned import LearnedSelfModel
+    from . import render as R
+
+    made, missing = [], []
+    for k, ad in enumerate(adapted_runs(run)):
+        body = None
+        try:
+            rec = json.loads((ad / "adapt.json").read_text())
+            ds = Dataset(rec.get("eval_data") or rec["data"])
+            if ds.manifest.get("source", "sim") != "sim":
+                missing.append(f"damage render of {ad.name}: {ds.path} is a recording (no true body to draw)")
+                continue
+            idx = [int(i) for i in rec.get("eval_poses", [])] or [0]
+            q = ds.joints_rad[idx[0]]
+            body = damaged_robot(ds.robot, damage_of_manifest(ds.manifest))
+            img = R.render_damage(LearnedSelfModel.load(run), LearnedSelfModel.load(ad), body.posed_mesh(q), q,
+                                  ("front", "iso"), size, resolution)
+            made.append((f"Damage ({body.damage.describe()}): original belief, belief after recovery on "
+                         f"{rec.get('observations', '?')} new observations, true body (Fig. 8B)",
+                         R.save_png(out / f"damage_belief_{k}.png", img)))
+        except (OSError, ValueError, KeyError, TypeError, IndexError, SelfModelError) as e:
+            missing.append(f"damage render of {ad}: {e}")
+        finally:
+            if body is not None and hasattr(body, "close"):
+                body.close()
+    return made, missing
+
+
 def _first_avoid_answer(run: Path):
     """(task, dense joint path (T, dof), obstacle box) of the first proposed plan in
     RUN/tasks/avoid-*.json, or None."""
@@ -228,8 +269,9 @@ def write_report(run_root, renders: bool = True, resolution: int = 96) -> Path:
             parts.append(_task_table(f))
         if renders:
             made, miss = _renders(run, out, resolution=resolution)
-            parts += [fig_html(c, p) for c, p in made]
-            missing += miss
+            made2, miss2 = _damage_renders(run, out, resolution=resolution)
+            parts += [fig_html(c, p) for c, p in made + made2]
+            missing += miss + miss2
         sections.append("\n".join(parts))
     # task and damage results kept beside the runs (the demo folder)
     if runs and runs != [root]:
