@@ -415,7 +415,10 @@ class Demo:
             EEHead(run=run, scratch=True).execute()
         say(f"[demo 5/7] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
         for kind in ("touch-any", "touch-ee", "avoid"):
-            Task(kind=kind, run=str(run), n=n_tasks, overwrite=True).execute()
+            try:
+                Task(kind=kind, run=str(run), n=n_tasks, overwrite=True).execute()
+            except SelfModelError as e:  # the tour goes on; the report lists what is missing
+                print(f"[demo] {kind} not run: {e}")
         say(f"[demo 6/7] damage: the robot is changed ({self.damage}); the self-model notices and says what changed")
         dmg = Damage.parse(self.damage)
         obs = self.out / f"observed-{_slug(self.damage)}"
