@@ -444,7 +444,7 @@ class Demo:
             say("[demo 7/7] recovery skipped" + (" (--quick)" if self.quick else ""))
         report = write_report(self.out)
         label = " (quick: lower accuracy than the full demo)" if self.quick else ""
-        print(f"[demo] done{label}: report {report.resolve()}")
+        say(f"[demo] done{label}: report {report.resolve()}")
         print(f"[demo] dataset {data}, run {run} (eval.json, eval.md, tasks/), pose 0 cloud {self.out / 'pose0.ply'}")
 
 
