@@ -113,6 +113,29 @@ def chain_report(run_dir: Path) -> dict | None:
     return {"estimate": chain_errors(est["axes"], est["points_m"], ta, tp), "learned": chain_errors(la, lp, ta, tp)}
 
 
+def unseen_split(run_dir: Path, data: Path, samples: int = 50_000, resolution: int = 256) -> dict:
+    """On the first test pose: the share of the true surface farther than 1 cm from that pose's
+    observed cloud, and the mean distance (m) from those samples, and from the others, to the
+    belief mesh (where a belief error comes from: surfaces the cameras saw, or not)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from selfmodel.data import Dataset
+    from selfmodel.query.learned import LearnedSelfModel
+    from selfmodel.query.meshing import model_mesh
+
+    ds = Dataset(data)
+    model = LearnedSelfModel.load(run_dir)
+    i = int(model.record["split"]["test"][0])
+    obs = ds[i]
+    true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(obs.joints_rad), samples, seed=1)[0])
+    pred = np.asarray(trimesh.sample.sample_surface(model_mesh(model, obs.joints_rad, resolution), samples, seed=2)[0])
+    to_belief = cKDTree(pred).query(true)[0]
+    unseen = cKDTree(obs.points_m).query(true)[0] > 0.01
+    return {"pose": i, "unseen_fraction": float(unseen.mean()), "unseen_to_belief_m": float(to_belief[unseen].mean()),
+            "seen_to_belief_m": float(to_belief[~unseen].mean())}
+
+
 def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: float, tag: str) -> dict:
     """Train fast and paper side by side (two processes, one thread each), then evaluate."""
     import multiprocessing as mp
@@ -146,6 +169,7 @@ def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: floa
         }
         if preset == "fast":
             res["presets"][preset]["chain_vs_urdf"] = chain_report(out)
+            res["presets"][preset]["unseen_split"] = unseen_split(out, data)
     return res
 
 
@@ -217,6 +241,12 @@ def _render_robot(name: str, r: dict) -> list[str]:
             "| learned, deg / mm | " + " | ".join(f"{a:.2f} / {d:.1f}" for a, d in zip(cv["learned"]["axis_deg"], cv["learned"]["line_mm"])) + " |",
             "",
         ]
+    us = P["fast"].get("unseen_split")
+    if us:
+        lines += [f"Where the fast model's error lies (test pose {us['pose']}, 256^3 belief): "
+                  f"{us['unseen_fraction'] * 100:.0f}% of the true surface is > 1 cm from that pose's observed cloud; "
+                  f"those samples are {us['unseen_to_belief_m'] * 1e3:.1f} mm from the belief on average, "
+                  f"the observed ones {us['seen_to_belief_m'] * 1e3:.1f} mm.", ""]
     lines += [
         "Learning curve: Chamfer-L1 to the true mesh (mm) of weight snapshots, first 3 test poses, 128^3 meshes:",
         "",

@@ -321,7 +321,9 @@ def plan(
 ) -> PlanResult:
     """Plan a collision-free joint path from ``q_start`` to ``q_goal`` with OMPL, the self-model
     as the collision checker. ``q_goal``: one goal (dof,) or several (G, dof), any of which
-    will do (OMPL's GoalStates: RRTConnect grows a tree from each; the path ends at one of them).
+    will do: the first (in order) with a free straight edge from the start is the path (see
+    :meth:`CollisionChecker.first_valid_motion`); otherwise OMPL's GoalStates (RRTConnect grows
+    a tree from each; the path ends at one of them).
 
     ``planner``: ``"rrtstar"`` (the paper's; stops at its first solution unless
     ``rrtstar_full_time``) or ``"rrtconnect"``; ``simplify`` runs OMPL's path simplifier
@@ -350,8 +352,13 @@ def plan(
     qg_all = qg_all[checker.valid(qg_all)]
     if len(qg_all) == 0:
         return result("invalid_goal", None)
-    if len(qg_all) == 1 and checker.motion_valid(qs, qg_all[0]):
-        return result("exact", np.stack([qs, qg_all[0]]), simplify)  # the straight edge is free: nothing to plan
+    # a free straight edge to a goal is the path: nothing to plan
+    if len(qg_all) == 1:
+        free = 0 if checker.motion_valid(qs, qg_all[0]) else None
+    else:
+        free = checker.first_valid_motion(qs, qg_all)
+    if free is not None:
+        return result("exact", np.stack([qs, qg_all[free]]), simplify)
     ou.setLogLevel(ou.LOG_NONE)
     if seed is not None:
         ou.RNG.setSeed(int(seed) + 1)  # OMPL refuses seed 0
@@ -493,11 +500,8 @@ def avoid(
         if k > 0 and left <= 0.05 * time_limit_s:
             break
         budget = left if k == len(stages) - 1 else 0.5 * left
-        free = checker.first_valid_motion(qs, cands)
-        # a free straight edge is the trajectory; otherwise one OMPL problem with every
-        # candidate as a goal, ending at whichever it reaches first
-        target = cands if free is None else cands[free]
-        pr = plan(checker, qs, target, planner=planner, time_limit_s=max(budget, 0.1 * time_limit_s),
+        # every candidate a goal: a free straight edge to one of them, else one OMPL problem
+        pr = plan(checker, qs, cands, planner=planner, time_limit_s=max(budget, 0.1 * time_limit_s),
                   simplify=simplify, seed=seed)
         if pr.status == "exact":
             j = int(np.argmin(np.linalg.norm(goal.candidates_q_rad - pr.path_rad[-1], axis=1)))

@@ -23,6 +23,7 @@ Colours: the belief is orange, the true robot grey-blue, targets green, obstacle
 from __future__ import annotations
 
 import io
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -238,6 +239,17 @@ class Renderer:
 # ----------------------------------------------------------------------------------------
 # composition and PNG output
 # ----------------------------------------------------------------------------------------
+
+@contextmanager
+def _using(renderer: "Renderer | None"):
+    """The caller's renderer, or a new one closed on exit."""
+    if renderer is not None:
+        yield renderer
+        return
+    with Renderer() as r:
+        yield r
+
+
 def _font(size: int):
     from PIL import ImageFont
 
@@ -362,9 +374,7 @@ def render_belief_vs_true(
     bmesh = belief if belief is not None else belief_mesh(model, q, resolution)
     tmesh = _robot_mesh(robot, q)
     pts = np.concatenate([bmesh.vertices, tmesh.vertices])
-    own = renderer is None
-    r = renderer or Renderer()
-    try:
+    with _using(renderer) as r:
         rows = []
         for v in views:
             cam = framing_camera(pts, v, size)
@@ -372,9 +382,6 @@ def render_belief_vs_true(
             b = r.render([Item(tmesh, TRUE_RGBA)], cam).rgb
             rows.append([label_image(a, f"belief ({v})"), label_image(b, f"true ({v})")])
         return grid(rows)
-    finally:
-        if own:
-            r.close()
 
 
 def render_interpolation(
@@ -400,16 +407,11 @@ def render_interpolation(
     trues = [_robot_mesh(robot, q) for q in qs] if with_true and robot is not None else []
     pts = np.concatenate([m.vertices for m in beliefs + trues])
     cam = framing_camera(pts, _views(view)[0], size)
-    own = renderer is None
-    r = renderer or Renderer()
-    try:
+    with _using(renderer) as r:
         rows = [[label_image(r.render([Item(m, BELIEF_RGBA)], cam).rgb, f"belief {k}") for k, m in enumerate(beliefs)]]
         if trues:
             rows.append([label_image(r.render([Item(m, TRUE_RGBA)], cam).rgb, f"true {k}") for k, m in enumerate(trues)])
         return grid(rows)
-    finally:
-        if own:
-            r.close()
 
 
 def task_items(
@@ -470,9 +472,7 @@ def render_task(
         for k in idx:
             snaps.append((int(k), task_items(_robot_mesh(robot, traj[k]), TRUE_RGBA, target, None, obstacle)))
     pts = np.concatenate([it.mesh.vertices for s in scenes + [s for _, s in snaps] for it in s])
-    own = renderer is None
-    r = renderer or Renderer()
-    try:
+    with _using(renderer) as r:
         rows = []
         for v in views:
             cam = framing_camera(pts, v, size)
@@ -483,9 +483,6 @@ def render_task(
         width = max(len(rw) for rw in rows)
         blank = np.full((size[1], size[0], 3), 255, np.uint8)
         return grid([rw + [blank] * (width - len(rw)) for rw in rows])
-    finally:
-        if own:
-            r.close()
 
 
 def render_damage(
@@ -515,17 +512,12 @@ def render_damage(
               (true_mesh, TRUE_RGBA, "true body")]
     panels = [p for p in panels if p[0] is not None]
     pts = np.concatenate([p[0].vertices for p in panels])
-    own = renderer is None
-    r = renderer or Renderer()
-    try:
+    with _using(renderer) as r:
         rows = []
         for v in views:
             cam = framing_camera(pts, v, size)
             rows.append([label_image(r.render([Item(m, c)], cam).rgb, f"{t} ({v})") for m, c, t in panels])
         return grid(rows)
-    finally:
-        if own:
-            r.close()
 
 
 __all__ = [

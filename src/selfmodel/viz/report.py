@@ -165,7 +165,14 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96)
     from . import render as R
 
     made, missing = [], []
-    for k, ad in enumerate(adapted_runs(run)):
+    adapted = adapted_runs(run)
+    if not adapted:
+        return made, missing
+    try:
+        original = LearnedSelfModel.load(run)
+    except SelfModelError as e:
+        return made, [f"damage renders of {run.name}: {e}"]
+    for k, ad in enumerate(adapted):
         body = None
         try:
             rec = json.loads((ad / "adapt.json").read_text())
@@ -176,7 +183,7 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96)
             idx = [int(i) for i in rec.get("eval_poses", [])] or [0]
             q = ds.joints_rad[idx[0]]
             body = damaged_robot(ds.robot, damage_of_manifest(ds.manifest))
-            img = R.render_damage(LearnedSelfModel.load(run), LearnedSelfModel.load(ad), body.posed_mesh(q), q,
+            img = R.render_damage(original, LearnedSelfModel.load(ad), body.posed_mesh(q), q,
                                   ("front", "iso"), size, resolution)
             made.append((f"Damage ({body.damage.describe()}): original belief, belief after recovery on "
                          f"{rec.get('observations', '?')} new observations, true body (Fig. 8B)",
