@@ -17,6 +17,7 @@ demo: $(STAMP)
 	$(VENV)/bin/selfmodel demo
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)

@@ -37,9 +37,9 @@ def _learned_run(work: Path, quick: bool) -> Path:
 
 
 def _cases(robot, n: int, rng: np.random.Generator):
-    from selfmodel.collect.damage import Damage
+    from selfmodel.robots.damage import Damage
 
-    from selfmodel.collect.damage import damaged_robot
+    from selfmodel.robots.damage import damaged_robot
     from selfmodel.errors import SelfModelError
 
     def feasible(d) -> bool:  # some angles put the arm into the floor whatever the other joints do
@@ -72,7 +72,8 @@ def _cases(robot, n: int, rng: np.random.Generator):
 def _observe_trials(robot, rig, cases: dict, seed0: int):
     """Observations of every trial (commanded joints, damaged clouds, intact clouds)."""
     from selfmodel.collect import Simulator
-    from selfmodel.collect.damage import DamagedSimulator, damaged_robot
+    from selfmodel.collect.damage import DamagedSimulator
+    from selfmodel.robots.damage import damaged_robot
     from selfmodel.damage.detect import Observations
 
     bounds = robot.scene_bounds()

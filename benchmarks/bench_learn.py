@@ -43,7 +43,7 @@ def _snapshot_curve(run: Path, data: Path, poses: int) -> list[dict]:
 
     ds = Dataset(data)
     model = LearnedSelfModel.load(run)
-    test = [int(i) for i in model.record["split"]["test"][:poses]]
+    test = [int(i) for i in model.record.split["test"][:poses]]
     rows = []
     for snap in sorted((run / "snapshots").glob("weights-*s.safetensors")):
         model.net.load_state_dict(load_tensors(snap))
@@ -126,7 +126,7 @@ def unseen_split(run_dir: Path, data: Path, samples: int = 50_000, resolution: i
 
     ds = Dataset(data)
     model = LearnedSelfModel.load(run_dir)
-    i = int(model.record["split"]["test"][0])
+    i = int(model.record.split["test"][0])
     obs = ds[i]
     true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(obs.joints_rad), samples, seed=1)[0])
     pred = np.asarray(trimesh.sample.sample_surface(model_mesh(model, obs.joints_rad, resolution), samples, seed=2)[0])

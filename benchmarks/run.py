@@ -23,7 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-STAGES = ["collect", "learn", "learn_kuka", "plan", "damage"]
+STAGES = ["collect", "learn", "learn_kuka", "noise", "plan", "plan_bound", "damage"]
 
 
 def machine() -> dict:

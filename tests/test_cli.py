@@ -1,6 +1,7 @@
 """The command line: every subcommand's help, and bad input -> one line, non-zero, no traceback."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,3 +126,172 @@ def test_empty_cloud_is_refused():
         fuse_clouds(np.full((10, 3), np.nan), None, (-1, -1, 0), (1, 1, 1), FusionConfig(), rng)
     with pytest.raises(SelfModelError, match="empty or all NaN"):
         fuse_clouds(np.zeros((0, 3)), None, (-1, -1, 0), (1, 1, 1), FusionConfig(), rng)
+
+
+# ----------------------------------------------------------------------------------------
+# bad inputs of the code review (one line, non-zero, nothing lost), in its order
+# ----------------------------------------------------------------------------------------
+def _copy_run(run, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(run, tmp_path / "run"))
+
+
+def _box_arm_args(tmp_path):
+    from conftest import BOX_ARM_URDF
+
+    urdf = tmp_path / "box_arm.urdf"
+    urdf.write_text(BOX_ARM_URDF)
+    return ["--robot", str(urdf), "--joints", "turn", "--ee-link", "arm"]
+
+
+def test_nan_joints_are_refused_by_train_and_leave_no_run(box_arm_dataset, tmp_path, capsys):
+    """Review 1: a NaN joint angle in one shard trained an all-NaN model with exit 0."""
+    import shutil
+
+    data = Path(shutil.copytree(box_arm_dataset, tmp_path / "data"))
+    f = sorted((data / "shards").iterdir())[1] / "joints_rad.npy"
+    q = np.load(f)
+    q[0, 0] = np.nan
+    np.save(f, q)
+    for preset in ("paper", "fast"):
+        _fails_cleanly(capsys, ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--preset", preset,
+                                "--steps", "1", "--quiet"], "pose 10 contain NaN or infinity")
+    assert not (tmp_path / "r").exists()
+
+
+def test_nan_joints_are_refused_by_queries(box_arm_run):
+    """Review 1, query side: SelfModel.sdf, mesh and features refuse NaN and infinity."""
+    from selfmodel.errors import SelfModelError
+    from selfmodel.query.learned import LearnedSelfModel
+
+    m = LearnedSelfModel.load(box_arm_run)
+    for call in (lambda: m.sdf(np.zeros((2, 3)), [np.nan]), lambda: m.sdf(np.full((2, 3), np.inf), [0.0]),
+                 lambda: m.mesh([np.nan]), lambda: m.kinematic_features([np.inf])):
+        with pytest.raises(SelfModelError, match="NaN or infinity"):
+            call()
+
+
+# Review 2 (full disk) and 3 (datasets verified on open, checksums): tests/data/test_dataset.py;
+# review 4 (ingest paths outside --src): tests/data/test_ingest.py.
+
+
+def test_joints_outside_the_limits_are_refused(box_arm_run, tmp_path, capsys):
+    """Review 5: interpolate accepted --to=9,9,9,9; render --joints / --to take the same check."""
+    out = tmp_path / "interp"
+    msg = "joint turn = 2.0000 rad is outside its limits [-1.5000, 1.5000] rad"
+    _fails_cleanly(capsys, ["interpolate", "--run", str(box_arm_run), "--from=0", "--to=2", "--steps", "2",
+                            "--out", str(out)], f"--to: {msg}")
+    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--joints=2", "--out", str(out)], f"--joints: {msg}")
+    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--joints=0", "--to=-2", "--out", str(out)],
+                   "--to: joint turn = -2.0000 rad is outside")
+    assert not out.exists()
+
+
+def test_figures_and_report_refuse_a_malformed_run_json(box_arm_run, tmp_path, capsys):
+    """Review 6: report wrote report.html into a run whose run.json was cut short."""
+    run = _copy_run(box_arm_run, tmp_path)
+    (run / "run.json").write_text('{"format": "selfm')
+    before = sorted(p.name for p in run.iterdir())
+    _fails_cleanly(capsys, ["report", "--run", str(run), "--no-renders"], "cannot read")
+    _fails_cleanly(capsys, ["figures", "--run", str(run)], "cannot read")
+    _fails_cleanly(capsys, ["report", "--run", str(tmp_path)], "cannot read")  # a folder of runs
+    _fails_cleanly(capsys, ["eval", "--run", str(run)], "cannot read")  # refused the same way
+    assert sorted(p.name for p in run.iterdir()) == before and not (tmp_path / "report.html").exists()
+
+
+def test_export_ply_refuses_a_negative_pose(tmp_path, small_rig_json, capsys):
+    """Review 7: --pose -1 wrote the last pose."""
+    out = tmp_path / "d"
+    assert main(["collect", "--out", str(out), "--poses", "2", "--rig", str(small_rig_json), "--quiet"]) == 0
+    _fails_cleanly(capsys, ["export-ply", "--data", str(out), "--pose", "-1", "--out", str(tmp_path / "p.ply")],
+                   "--pose must be a pose index >= 0; got -1")
+    assert not (tmp_path / "p.ply").exists()
+
+
+def test_render_writes_into_the_run_folder(box_arm_run, tmp_path, monkeypatch, capsys):
+    """Review 8: render wrote ./renders in the current directory."""
+    run = _copy_run(box_arm_run, tmp_path)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    assert main(["render", "--run", str(run), "--pose", "0", "--views", "front", "--size", "64", "48",
+                 "--resolution", "24"]) == 0
+    assert (run / "renders" / "belief_vs_true.png").is_file()
+    assert not any(cwd.iterdir())
+    _fails_cleanly(capsys, ["render", "--run", str(run), "--pose", "0"], "output file exists")
+
+
+@pytest.mark.parametrize(
+    "argv, says, help_of",
+    [
+        (["collect", "--out", "o", "--poses", "abc"], "error parsing --poses: invalid literal for int()", "collect"),
+        (["collect", "--poses", "abc"], "missing from selfmodel collect: --out PATH", "collect"),
+        (["eval", "--split", "nosuch", "--run", "r"], "invalid choice 'nosuch' for argument '--split'", "eval"),
+        (["task", "nosuch", "--run", "r"], "invalid choice 'nosuch' for argument 'kind'", "task"),
+        (["collect", "--out", "o", "--bogus", "1"], "unrecognized options: --bogus, 1", "collect"),
+        (["render", "--run", "r", "--size", "1"], "missing value for argument '--size'", "render"),
+        (["nosuch"], "unrecognized options: nosuch; Available subcommands: robots, collect", None),
+        ([], "missing subcommand: Expected one of {robots,", None),
+    ],
+)
+@pytest.mark.parametrize("stdout_encoding", ["utf-8", "ascii"])  # tyro draws UTF-8 borders only for a utf-8 stdout
+def test_argument_errors_are_one_line(argv, says, help_of, stdout_encoding, tmp_path, monkeypatch, capsys):
+    """Review 9: the parser printed a box of 6-9 lines."""
+    import io
+    import sys
+
+    monkeypatch.setattr(sys, "stdout", io.TextIOWrapper(io.BytesIO(), encoding=stdout_encoding))
+    monkeypatch.chdir(tmp_path)
+    err = _fails_cleanly(capsys, argv, says)
+    assert err.endswith(f"(see selfmodel {help_of} --help)" if help_of else "(see selfmodel --help)"), err
+    assert main(argv) == 2
+    assert not any(tmp_path.iterdir())
+
+
+def test_eval_poses_must_be_positive(box_arm_run, capsys):
+    """Review 10: --poses 0 said the split was empty."""
+    _fails_cleanly(capsys, ["eval", "--run", str(box_arm_run), "--poses", "0"], "--poses must be at least 1; got 0")
+
+
+def test_a_train_that_fails_early_leaves_nothing_behind(tmp_path, capsys):
+    """Review 11: a train refused for too few poses left R/ behind, and the retry needed --overwrite."""
+    data = tmp_path / "d"
+    assert main(["collect", *_box_arm_args(tmp_path), "--out", str(data), "--poses", "5", "--points", "256",
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "runs" / "r"
+    for _ in range(2):  # the retry meets the same error, not "a run already exists"
+        _fails_cleanly(capsys, ["train", "--data", str(data), "--out", str(out), "--steps", "2", "--quiet"], "too few poses")
+        assert not (tmp_path / "runs").exists()
+    out.mkdir(parents=True)
+    (out / "notes.txt").write_text("mine")  # a folder the user made is kept, with what it held
+    _fails_cleanly(capsys, ["train", "--data", str(data), "--out", str(out), "--steps", "2", "--quiet"],
+                   "not a selfmodel run")
+    (out / "notes.txt").unlink()
+    _fails_cleanly(capsys, ["train", "--data", str(data), "--out", str(out), "--steps", "2", "--quiet"], "too few poses")
+    assert out.is_dir() and not any(out.iterdir())
+
+
+def test_view_warns_when_it_listens_beyond_this_machine(monkeypatch, capsys):
+    """Review 12: --host 0.0.0.0 served on every interface with no warning."""
+    from selfmodel.viz import viewer
+
+    class Served:
+        url, port = "http://0.0.0.0:8123/", 8123
+
+        def stop(self):
+            pass
+
+    asked = []
+    monkeypatch.setattr(viewer, "serve_run", lambda run, **kw: asked.append(kw) or Served())
+    for host, warned in (("0.0.0.0", True), ("192.168.1.5", True), ("::1", False), ("localhost", False), (None, False)):
+        argv = ["view", "--run", "r", "--seconds", "0"] + (["--host", host] if host else [])
+        assert main(argv) == 0
+        err = capsys.readouterr().err.strip().splitlines()
+        if warned:
+            assert len(err) == 1 and err[0].startswith(f"selfmodel: warning: the viewer listens on {host}"), err
+            assert "port 8123" in err[0]
+        else:
+            assert err == []
+    assert [kw["allow_remote"] for kw in asked] == [True, True, True, True, False]

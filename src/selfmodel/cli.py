@@ -12,14 +12,13 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from .cli_common import parse_joints, print_summary, print_table
+from .cli_damage import Adapt, DamageExperiment, Diagnose  # resilience subcommands
+from .cli_real import PlanPoses, RosbagOptions  # real-robot subcommands (imports nothing heavy)
+from .cli_tasks import EEHead, Task  # planning subcommands
+from .cli_viz import Figures, Render, Report, View  # seeing subcommands
 from .errors import SelfModelError
-
-
-def _print_table(rows: list[list[str]], header: list[str]) -> None:
-    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    for r in rows:
-        print("  ".join(str(x).ljust(w) for x, w in zip(r, widths)))
+from .run import RunFolder
 
 
 # ----------------------------------------------------------------------------------------
@@ -58,7 +57,7 @@ class Robots:
         print(f"ee link   {d['ee_link']}  offset {d['ee_offset_m']} m")
         lo, hi = r.scene_bounds()
         print(f"bounds    min {lo.tolist()} max {hi.tolist()} m")
-        _print_table(
+        print_table(
             [[j["name"], f"{j['lower_rad']:+.4f}", f"{j['upper_rad']:+.4f}"] for j in d["joints"]],
             ["joint", "lower (rad)", "upper (rad)"],
         )
@@ -80,6 +79,9 @@ class Collect:
     """Seed of the poses, the sensor noise and the split."""
     noise: bool = False
     """Sensor realism: depth noise, camera calibration error, grazing-angle dropout."""
+    joint_lag_s: float = 0.0
+    """Simulate joint readings taken this long before the depth frame while the arm moves (e.g. 0.03);
+    the speed is the rig's noise.joint_speed_rad_s (0.5 rad/s unless a --rig says otherwise)."""
     resume: bool = False
     """Continue (or extend) an existing dataset made with the same settings."""
     overwrite: bool = False
@@ -102,13 +104,13 @@ class Collect:
     the commanded ones; the scene bounds stay the intact robot's."""
 
     def execute(self) -> None:
-        from .collect.damage import Damage
+        from .robots.damage import Damage
         from .data.collect_job import collect_dataset, rig_for
         from .robots import load_robot
 
         damage = Damage.parse(self.damage)
         robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
-        rig = rig_for(robot, self.rig, self.noise, self.points)
+        rig = rig_for(robot, self.rig, self.noise, self.points, self.joint_lag_s)
         ds = collect_dataset(
             self.out,
             robot,
@@ -122,17 +124,18 @@ class Collect:
             progress=not self.quiet,
             damage=damage,
         )
-        _print_summary(ds.summary())
+        print_summary(ds.summary())
 
 
 @dataclass(frozen=True)
 class Ingest:
-    """Ingest real recordings (depth images, point clouds, or the paper's official data) as a dataset."""
+    """Ingest real recordings (depth images, point clouds, the paper's official data, or a ROS 1/2 bag) as a dataset."""
 
-    format: Literal["depth", "cloud", "official"]
-    """'depth' (cameras + depth images), 'cloud' (fused clouds) or 'official' (the paper's release); see the README."""
+    format: Literal["depth", "cloud", "official", "rosbag"]
+    """'depth' (cameras + depth images), 'cloud' (fused clouds), 'official' (the paper's release) or 'rosbag'
+    (a ROS 1 or ROS 2 bag; see docs/real-robot.md); see the README."""
     src: Path
-    """Source folder of the recording."""
+    """Source folder of the recording (for rosbag: the .bag file, ROS 2 bag folder or .mcap file)."""
     out: Path
     """Output dataset folder (refused if it exists, unless --overwrite)."""
     robot: str = "wx200"
@@ -151,12 +154,20 @@ class Ingest:
     """Replace an existing dataset at --out (only once the new one is complete)."""
     quiet: bool = False
     """No progress bar."""
+    rosbag: Annotated[RosbagOptions, tyro.conf.OmitArgPrefixes] = RosbagOptions()
+    """Options of --format rosbag."""
 
     def execute(self) -> None:
         from .data.ingest import ingest_dataset
         from .robots import load_robot
 
+        if self.format != "rosbag":
+            self.rosbag.check_unused(self.format)
         robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
+        if self.format == "rosbag":
+            from .cli_real import ingest_rosbag_command
+
+            return ingest_rosbag_command(self, robot)
         ds = ingest_dataset(
             self.format,
             self.src,
@@ -168,26 +179,43 @@ class Ingest:
             overwrite=self.overwrite,
             progress=not self.quiet,
         )
-        _print_summary(ds.summary())
+        print_summary(ds.summary())
 
 
 @dataclass(frozen=True)
 class Info:
-    """Summarize a dataset."""
+    """Summarize a dataset (opening it checks every shard file's shape and size)."""
 
     data: Path
     """Dataset folder."""
     json: bool = False
     """Print JSON instead of text."""
+    verify: bool = False
+    """Also recompute the sha256 of every shard file and compare with the checksums written at collection."""
 
     def execute(self) -> None:
         from .data import Dataset
 
-        s = Dataset(self.data).summary()
+        ds = Dataset(self.data)
+        s = ds.summary()
+        if self.verify:
+            v = ds.verify_checksums()
+            if v["mismatches"]:
+                bad = v["mismatches"]
+                raise SelfModelError(f"{len(bad)} file(s) of {ds.path} do not match the checksums written at collection: "
+                                     f"{', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}")
+            if v["verified_shards"] == 0:
+                raise SelfModelError(f"cannot verify {ds.path}: its shards carry no checksums (written before selfmodel "
+                                     "recorded them); the shapes and sizes of its files are as the manifest says")
+            s["verified"] = v
         if self.json:
             print(json.dumps(s, indent=2))
         else:
-            _print_summary(s)
+            print_summary(s)
+            if self.verify:
+                old = len(s["verified"]["without_checksums"])
+                print(f"verified       sha256 of {s['verified']['files']} files in {s['verified']['verified_shards']} shards match"
+                      + (f" ({old} older shards carry no checksums)" if old else ""))
 
 
 @dataclass(frozen=True)
@@ -208,26 +236,14 @@ class ExportPly:
 
         if self.out.exists() and not self.overwrite:
             raise SelfModelError(f"output file exists: {self.out} (use --overwrite to replace it)")
+        if self.pose < 0:
+            raise SelfModelError(f"--pose must be a pose index >= 0; got {self.pose}")
         ds = Dataset(self.data)
         try:
             path = ds.export_ply(self.pose, self.out)
         except IndexError as e:
             raise SelfModelError(str(e)) from None
         print(f"wrote {path} ({ds.points_per_pose} points with normals)")
-
-
-def _parse_joints(text: str, dof: int, what: str):
-    import numpy as np
-
-    try:
-        q = np.array([float(x) for x in text.replace(",", " ").split()], dtype=np.float64)
-    except ValueError:
-        raise SelfModelError(f"{what} must be {dof} numbers (radians), e.g. '0.1,0.2,...'; got {text!r}") from None
-    if len(q) != dof:
-        raise SelfModelError(f"{what} needs {dof} joint values (radians); got {len(q)}")
-    if not np.all(np.isfinite(q)):
-        raise SelfModelError(f"{what} contains NaN or infinity")
-    return q
 
 
 @dataclass(frozen=True)
@@ -292,10 +308,12 @@ class Eval:
     def execute(self) -> None:
         from .query.evaluate import EvalConfig, evaluate, markdown_table
 
+        if self.poses is not None and self.poses < 1:
+            raise SelfModelError(f"--poses must be at least 1; got {self.poses}")
         res = evaluate(self.run, self.data, EvalConfig(split=self.split, poses=self.poses, resolution=self.resolution),
                        progress=not self.quiet)
         print(markdown_table(res))
-        print(f"wrote {self.run / 'eval.json'} and {self.run / 'eval.md'}")
+        print(f"wrote {RunFolder(self.run).eval_json} and {RunFolder(self.run).eval_md}")
 
 
 @dataclass(frozen=True)
@@ -322,8 +340,9 @@ class Interpolate:
         from .query.meshing import model_mesh
 
         model = LearnedSelfModel.load(self.run)
-        q0 = _parse_joints(self.from_, model.dof, "--from")
-        q1 = _parse_joints(self.to, model.dof, "--to")
+        limits = (model.joint_names, model.normalizer.q_lower_rad, model.normalizer.q_upper_rad)
+        q0 = parse_joints(self.from_, model.dof, "--from", limits)
+        q1 = parse_joints(self.to, model.dof, "--to", limits)
         if self.steps < 2:
             raise SelfModelError(f"--steps must be at least 2; got {self.steps}")
         try:
@@ -368,12 +387,12 @@ class Demo:
 
     def execute(self) -> None:
         from .cli_tasks import EEHead, Task
-        from .collect.damage import Damage
+        from .robots.damage import Damage
         from .damage.diagnose import diagnose
         from .damage.experiment import _slug, collect_case
         from .damage.recover import AdaptConfig, adapt, poses_for_train_count
         from .data.collect_job import collect_dataset, rig_for
-        from .data.format import atomic_write_json
+        from ._io import atomic_write_json
         from .query.evaluate import EvalConfig, evaluate, markdown_table
         from .query.learned import LearnedSelfModel
         from .robots import load_robot
@@ -395,23 +414,23 @@ class Demo:
         say(f"[demo 1/7] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
         resume = (data / "dataset.json").exists()
         ds = collect_dataset(data, robot, poses, rig=rig_for(robot), workers=self.workers, resume=resume)
-        _print_summary(ds.summary())
+        print_summary(ds.summary())
         ds.export_ply(0, self.out / "pose0.ply")
         run = self.out / "run-fast"
         cfg = preset_config("fast", minutes=minutes)
-        done = (run / "run.json").exists() and read_run(run)["status"].get("done")
+        done = RunFolder(run).exists() and read_run(run)["status"].get("done")
         if done:
             say(f"[demo 2/7] reusing the trained model in {run}")
         else:
             say(f"[demo 2/7] training the fast self-model for {minutes:g} min (joint angles + clouds only)")
-            train(data, run, cfg, resume=(run / "run.json").exists())
+            train(data, run, cfg, resume=RunFolder(run).exists())
         say(f"[demo 3/7] evaluating on {n_eval} test poses (belief meshes vs the true robot and the baselines)")
         res = evaluate(run, data, EvalConfig(poses=n_eval))
         print(markdown_table(res))
         say("[demo 4/7] training the end-effector head on the frozen kinematic branch, and the from-scratch baseline")
-        if not (run / "ee_head.safetensors").exists():
+        if not RunFolder(run).ee_head.exists():
             EEHead(run=run).execute()
-        if not (run / "ee_scratch.safetensors").exists():
+        if not RunFolder(run).ee_scratch.exists():
             EEHead(run=run, scratch=True).execute()
         say(f"[demo 5/7] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
         for kind in ("touch-any", "touch-ee", "avoid"):
@@ -426,11 +445,11 @@ class Demo:
         model = LearnedSelfModel.load(run)
         diag, record = diagnose(model, obs, data, poses=5)
         print(diag.text())
-        (run.parent / f"{run.name}-damage").mkdir(exist_ok=True)
-        atomic_write_json(run.parent / f"{run.name}-damage" / "diagnosis.json", {**record, "quick": self.quick})
+        RunFolder(run).damage.mkdir(exist_ok=True)
+        atomic_write_json(RunFolder(run).damage / "diagnosis.json", {**record, "quick": self.quick})
         if self.recover and not self.quick:
-            adapted = run.parent / f"{run.name}-damage" / "adapted"
-            if (adapted / "adapt.json").exists():
+            adapted = RunFolder(run).damage / "adapted"
+            if RunFolder(adapted).adapt.exists():
                 say(f"[demo 7/7] reusing the recovered model in {adapted}")
             else:
                 say("[demo 7/7] recovery: continued training on 50 new observations of the changed robot")
@@ -448,24 +467,11 @@ class Demo:
         print(f"[demo] dataset {data}, run {run} (eval.json, eval.md, tasks/), pose 0 cloud {self.out / 'pose0.ply'}")
 
 
-def _print_summary(s: dict) -> None:
-    print(f"dataset        {s['path']}")
-    print(f"robot          {s['robot']} ({s['dof']} DoF: {', '.join(s['joints'])})")
-    print(f"poses          {s['poses']}  (train {s['split']['train']}, val {s['split']['val']}, test {s['split']['test']})")
-    print(f"points/pose    {s['points_per_pose']}  (mean distinct 2 mm voxels seen: {s['voxels_observed_mean']:.0f})")
-    print(f"bounds (m)     min {s['bounds_m'][0]}  max {s['bounds_m'][1]}")
-    print(f"source         {s['source']}{'  (sensor noise on)' if s['noise'] else ''}")
-    print(f"on disk        {s['bytes_on_disk'] / 1e6:.1f} MB  ({s['bytes_per_pose'] / 1e3:.1f} kB per pose)")
-
-
-from .cli_damage import Adapt, DamageExperiment, Diagnose  # noqa: E402  (resilience subcommands)
-from .cli_viz import Figures, Render, Report, View  # noqa: E402  (seeing subcommands)
-from .cli_tasks import EEHead, Task  # noqa: E402  (planning subcommands)
-
 COMMANDS = Union[
     Annotated[Robots, tyro.conf.subcommand("robots")],
     Annotated[Collect, tyro.conf.subcommand("collect")],
     Annotated[Ingest, tyro.conf.subcommand("ingest")],
+    Annotated[PlanPoses, tyro.conf.subcommand("plan-poses")],
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[ExportPly, tyro.conf.subcommand("export-ply")],
     Annotated[Train, tyro.conf.subcommand("train")],
@@ -484,10 +490,76 @@ COMMANDS = Union[
 ]
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(COMMANDS, args=argv, prog="selfmodel", description="Full-body visual self-models of robots.")
+def _parse(argv: list[str] | None):
+    """The subcommand the arguments describe. tyro reports an argument error as a box of 6-9
+    lines on stderr and exits 2; here it becomes one :class:`SelfModelError` line, with the
+    subcommand's --help named. Help (exit 0) and tyro's warnings pass through unchanged."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
     try:
-        args.execute()
+        with contextlib.redirect_stderr(buf):
+            args = tyro.cli(COMMANDS, args=argv, prog="selfmodel", description="Full-body visual self-models of robots.")
+    except SystemExit as e:
+        if e.code in (0, None):
+            sys.stderr.write(buf.getvalue())
+            raise
+        given = list(sys.argv[1:] if argv is None else argv)
+        raise SelfModelError(_one_line_parse_error(buf.getvalue(), given)) from None
+    sys.stderr.write(buf.getvalue())
+    return args
+
+
+def _one_line_parse_error(box: str, argv: list[str]) -> str:
+    """tyro's error box as one line: its first section (without the indented help texts), a
+    list of subcommands if it gives one, and where to find the help. tyro draws the box with
+    UTF-8 borders (the title in the top border) or, depending on the terminal, without
+    borders (the title on a line of its own above a rule of dashes); both are read."""
+    import re
+    import typing
+
+    title, items = "", []  # items: None for a rule, else a content line with its indentation
+    for line in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines():
+        s = line.strip()
+        if s.startswith("╭"):
+            title = title or s.strip("╭╮─ ")
+            continue
+        if s.startswith("╰") or not s.strip("│|"):
+            continue
+        inner = line.rstrip()
+        inner = inner.strip()[1:-1] if s[:1] in "│|" and s[-1:] in "│|" and len(s) > 1 else inner
+        if inner.strip() and set(inner.strip()) <= set("─-"):
+            items.append(None)
+        elif inner.strip():
+            items.append(inner)
+    if not title and len(items) > 1 and items[0] is not None and items[1] is None:
+        title, items = items[0].strip(), items[2:]
+    sections: list[list[str]] = [[]]
+    for item in items:
+        if item is None:
+            sections.append([])
+        else:
+            sections[-1].append(item)
+    sections = [sec for sec in sections if sec]
+    message = ""
+    if sections:
+        base = len(sections[0][0]) - len(sections[0][0].lstrip())
+        message = " ".join(ln.strip() for ln in sections[0] if len(ln) - len(ln.lstrip()) - base <= 4)
+        message += "".join("; " + " ".join(ln.strip() for ln in sec) for sec in sections[1:]
+                           if sec[0].strip().startswith("Available subcommands"))
+    if title and message.startswith("Expected"):  # e.g. "Missing subcommand": "Expected one of {...}"
+        message = f"{title}: {message}"
+    message = message[:1].lower() + message[1:]
+    names = {getattr(m, "name", None) for a in typing.get_args(COMMANDS) for m in typing.get_args(a)[1:]}
+    sub = argv[0] if argv and argv[0] in names else None
+    see = f"selfmodel {sub} --help" if sub else "selfmodel --help"
+    return f"{' '.join(message.split()) or 'invalid arguments'} (see {see})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        _parse(argv).execute()
     except SelfModelError as e:
         print(f"selfmodel: error: {e}", file=sys.stderr)
         return e.exit_code

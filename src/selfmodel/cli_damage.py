@@ -13,12 +13,13 @@ import tyro
 
 from .damage.experiment import ExperimentConfig
 from .errors import SelfModelError
+from .run import RunFolder, RunRecord
 
 
 def _write_json(path: Path | None, obj: dict) -> None:
     if path is None:
         return
-    from .data.format import atomic_write_json
+    from ._io import atomic_write_json
 
     atomic_write_json(Path(path), obj)
 
@@ -72,22 +73,21 @@ def _model_and_reference(run: Path | None, intact: Path | None, oracle: bool):
             raise SelfModelError("--oracle needs --intact DATA (or --run RUN for its dataset)")
         from .query import OracleSelfModel
 
-        ref = Dataset(intact) if intact is not None else _run_dataset(run)
+        ref = Dataset(intact) if intact is not None else _run_dataset(RunFolder(run).read())
         return OracleSelfModel(ref.robot), ref
     if run is None:
         raise SelfModelError("give --run RUN (a trained self-model), or --oracle with --intact DATA")
     from .query.learned import LearnedSelfModel
 
     model = LearnedSelfModel.load(run)
-    ref = Dataset(intact) if intact is not None else _run_dataset(run)
+    ref = Dataset(intact) if intact is not None else _run_dataset(model.record)
     return model, ref
 
 
-def _run_dataset(run: Path):
+def _run_dataset(record: RunRecord):
     from .data import Dataset
-    from .train.checkpoint import read_run
 
-    p = Path(read_run(run).get("dataset", {}).get("path", ""))
+    p = record.dataset_path or Path("")
     if not (p / "dataset.json").exists():
         raise SelfModelError(f"no intact reference: the run's dataset {p} is not here; pass --intact DATA")
     return Dataset(p)
@@ -140,7 +140,7 @@ class Adapt:
             print(json.dumps(res, indent=2))
         else:
             print(text(res))
-            print(f"wrote {self.out / 'adapt.json'}")
+            print(f"wrote {RunFolder(self.out).adapt}")
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ class DamageExperiment:
     def execute(self) -> None:
         from .damage.experiment import experiment_text, run_experiment
 
-        out = self.out or self.run.parent / f"{self.run.name}-damage"
+        out = self.out or RunFolder(self.run).damage
         cfg = self.experiment
         log = (lambda s: None) if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
         res = run_experiment(self.run, out, cfg, progress=not self.quiet and not self.json, log=log)

@@ -11,6 +11,7 @@ from typing import Literal
 import tyro
 
 from .errors import SelfModelError
+from .run import RunFolder
 
 
 def _progress(label: str):
@@ -74,7 +75,7 @@ class Task:
             raise SelfModelError(f"--n must be at least 1; got {self.n}")
         if self.threads < 1:
             raise SelfModelError(f"--threads must be at least 1; got {self.threads}")
-        out = self.out or (Path(f"tasks-oracle-{self.robot}") if self.run == "oracle" else Path(self.run) / "tasks")
+        out = self.out or (Path(f"tasks-oracle-{self.robot}") if self.run == "oracle" else RunFolder(self.run).tasks)
         stem = f"{self.kind}-n{self.n}-s{self.seed}"
         files = [out / f"{stem}.json", out / f"{stem}.md"]
         for f in files:
@@ -94,7 +95,7 @@ class Task:
             res = run_avoid(subject, self.n, self.seed, opts, rules=rules, planner=self.planner, margin_m=self.margin,
                             tau=self.tau, time_limit_s=self.time_limit, progress=prog)
         table = markdown(res)
-        from .data.format import atomic_write_bytes
+        from ._io import atomic_write_bytes
 
         try:
             out.mkdir(parents=True, exist_ok=True)

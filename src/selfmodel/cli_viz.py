@@ -5,16 +5,38 @@ options (``--help`` shows their docstrings) and whose :meth:`execute` runs it.""
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cli_common import parse_joints
 from .errors import SelfModelError
 
 
-def _parse_q(text: str, dof: int, what: str):
-    from .cli import _parse_joints
+def _check_run_records(root: Path) -> None:
+    """Refuse a run folder (or a folder of runs) whose run.json is unreadable or not a run
+    record, with eval's message (figures and the report need none of the model's fields)."""
+    from ._io import read_json_record
+    from .run import RUN_FORMAT, RunFolder
 
-    return _parse_joints(text, dof, what)
+    root = Path(root)
+    if not root.is_dir():
+        return  # the command itself reports a missing folder
+    runs = [RunFolder(root)] if RunFolder(root).exists() else [RunFolder(p) for p in sorted(root.iterdir()) if p.is_dir()]
+    for run in runs:
+        if run.exists():
+            read_json_record(run.path, RunFolder.RECORD, RUN_FORMAT, "run", ())
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 @dataclass(frozen=True)
@@ -49,6 +71,10 @@ class View:
         viewer = serve_run(self.run, host=host, port=self.port, allow_remote=self.host is not None,
                            resolution=self.resolution, preview_resolution=self.preview_resolution, oracle=self.oracle)
         try:
+            if not _is_loopback(host):
+                print(f"selfmodel: warning: the viewer listens on {host}, not only on this machine: anyone who can "
+                      f"reach port {viewer.port} of it can see the model and drive the tasks",
+                      file=sys.stderr, flush=True)
             print(f"viewer of {self.run} at {viewer.url}  (Ctrl-C to stop)", flush=True)
             t_end = None if self.seconds is None else time.monotonic() + self.seconds
             while t_end is None or time.monotonic() < t_end:
@@ -67,8 +93,8 @@ class Render:
 
     run: Path
     """Run folder."""
-    out: Path = Path("renders")
-    """Output folder."""
+    out: Path | None = None
+    """Output folder (default RUN/renders)."""
     pose: int | None = None
     """Dataset pose whose joints to render (default: the first test pose)."""
     joints: str | None = None
@@ -93,8 +119,7 @@ class Render:
 
         import numpy as np
 
-        from .query.learned import LearnedSelfModel
-        from .robots import load_robot, spec_from_record
+        from .query.open import open_run
         from .viz import render as R
 
         if self.size[0] < 16 or self.size[1] < 16 or self.size[0] > 4096 or self.size[1] > 4096:
@@ -102,20 +127,17 @@ class Render:
         if self.resolution < 8:
             raise SelfModelError(f"--resolution must be at least 8; got {self.resolution}")
         R._views(self.views)  # an unknown view name is an error before any work
-        model = LearnedSelfModel.load(self.run)
-        robot = load_robot(spec_from_record(model.record["robot"]))
+        model, robot, ds = open_run(self.run, dataset_required=self.joints is None)
         if self.joints is not None and self.pose is not None:
             raise SelfModelError("give --pose or --joints, not both")
+        limits = (robot.joint_names, robot.q_lower_rad, robot.q_upper_rad)
         if self.joints is not None:
-            q = _parse_q(self.joints, model.dof, "--joints")
+            q = parse_joints(self.joints, model.dof, "--joints", limits)
             what = "joints"
         else:
-            from .data import Dataset
-
-            ds = Dataset(model.record["dataset"]["path"])
             idx = self.pose
             if idx is None:
-                test = [i for i in model.record.get("split", {}).get("test", []) if i < len(ds)]
+                test = [i for i in model.record.split["test"] if i < len(ds)]
                 idx = test[0] if test else 0
             if not 0 <= idx < len(ds):
                 raise SelfModelError(f"--pose must be in [0, {len(ds) - 1}]; got {idx}")
@@ -125,19 +147,24 @@ class Render:
             from .query.oracle import OracleSelfModel
 
             model = OracleSelfModel(robot)
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise SelfModelError(f"cannot create {self.out}: {e.strerror or e}") from None
-        name = "interpolation.png" if self.to else "belief_vs_true.png"
-        path = self.out / name
-        if path.exists() and not self.overwrite:
-            raise SelfModelError(f"output file exists: {path} (use --overwrite to replace it)")
-        t0 = time.perf_counter()
+        q1 = None
         if self.to:
             if self.steps < 2:
                 raise SelfModelError(f"--steps must be at least 2; got {self.steps}")
-            q1 = _parse_q(self.to, model.dof, "--to")
+            q1 = parse_joints(self.to, model.dof, "--to", limits)
+        from .run import RunFolder
+
+        out = self.out if self.out is not None else RunFolder(self.run).renders
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
+        name = "interpolation.png" if self.to else "belief_vs_true.png"
+        path = out / name
+        if path.exists() and not self.overwrite:
+            raise SelfModelError(f"output file exists: {path} (use --overwrite to replace it)")
+        t0 = time.perf_counter()
+        if q1 is not None:
             img = R.render_interpolation(model, robot, q, q1, self.steps, self.views[0] if self.views else "iso",
                                          self.size, self.resolution)
         else:
@@ -162,6 +189,7 @@ class Figures:
     def execute(self) -> None:
         from .viz.figures import make_figures
 
+        _check_run_records(self.run)
         results = make_figures(self.run, self.out, self.only or None)
         wrote = 0
         for r in results:
@@ -189,6 +217,7 @@ class Report:
     def execute(self) -> None:
         from .viz.report import write_report
 
+        _check_run_records(self.run)
         path = write_report(self.run, renders=not self.no_renders, resolution=self.resolution)
         print(f"wrote {path}")
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import small_rig
-from selfmodel.collect.damage import STICK_LINK, Damage, damaged_robot
+from selfmodel.query.commanded import damaged_oracle
+from selfmodel.robots.damage import STICK_LINK, Damage, damaged_robot
 from selfmodel.data.collect_job import collect_dataset
 from selfmodel.errors import SelfModelError
 
@@ -58,7 +59,7 @@ def test_stick_is_a_new_link_on_the_end_effector(wx200, tmp_path):
         # the stick runs 15 cm along the end-effector link's x axis from the EE point
         T = d.body.link_transforms(q)[d.body.link_names.index("ee_link")]
         tip = T[:3, :3] @ np.array([0.15, 0, 0]) + T[:3, 3]
-        oracle = d.oracle()
+        oracle = damaged_oracle(d)
         assert abs(float(oracle.sdf(tip[None], q)[0])) < 1e-6
         from selfmodel.query import OracleSelfModel
 

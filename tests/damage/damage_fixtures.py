@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 
 from selfmodel.collect.rig import RigConfig
-from selfmodel.collect.damage import Damage
+from selfmodel.robots.damage import Damage
 from selfmodel.data.collect_job import collect_dataset
 from selfmodel.robots import load_robot
 

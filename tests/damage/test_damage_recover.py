@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from selfmodel.collect.damage import Damage
+from selfmodel.robots.damage import Damage
 from selfmodel.damage.recover import AdaptConfig, adapt, poses_for_train_count, steps_per_epoch, text
 from selfmodel.data import Dataset
 from selfmodel.data.collect_job import collect_dataset

@@ -143,3 +143,125 @@ def test_truncated_or_missing_files_give_clear_errors(tmp_path, wx200):
         Dataset(out)
     with pytest.raises(SelfModelError, match="not found"):
         Dataset(tmp_path / "nothing")
+
+
+# ----------------------------------------------------------------------------------------
+# bad data on disk: refused on open, and never written
+# ----------------------------------------------------------------------------------------
+def _npy(out: Path, shard: int, stem: str) -> Path:
+    return list_shards(out)[shard][2] / f"{stem}.npy"
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "deleted", "longer", "other shape", "other dtype"])
+def test_every_shard_file_is_checked_on_open(tmp_path, wx200, damage):
+    out = tmp_path / "d"
+    _collect(out, wx200, 6, shard_size=3)
+    f = _npy(out, 1, "points_q")  # the second shard, which a summary never reads
+    if damage == "truncated":
+        os.truncate(f, 200)
+    elif damage == "empty":
+        f.write_bytes(b"")
+    elif damage == "deleted":
+        f.unlink()
+    elif damage == "longer":
+        f.write_bytes(f.read_bytes() + b"\0" * 16)
+    elif damage == "other shape":
+        np.save(f, np.load(f)[:, :100])
+    else:
+        np.save(f, np.load(f).astype(np.int32))
+    says = {"truncated": "truncated", "empty": "truncated", "deleted": "lacks points_q.npy", "longer": "bytes",
+            "other shape": "the manifest implies", "other dtype": "the manifest implies"}[damage]
+    with pytest.raises(SelfModelError, match=says):
+        Dataset(out)
+
+
+def test_non_finite_joints_are_refused_on_open(tmp_path, wx200):
+    out = tmp_path / "d"
+    _collect(out, wx200, 6, shard_size=3)
+    f = _npy(out, 1, "joints_rad")
+    q = np.load(f)
+    q[1, 2] = np.inf
+    np.save(f, q)
+    with pytest.raises(SelfModelError, match="pose 4 contain NaN or infinity"):
+        Dataset(out)
+
+
+def test_write_shard_refuses_non_finite_values_before_writing(tmp_path, wx200):
+    from selfmodel.data.format import write_shard
+
+    out = tmp_path / "d"
+    ds = _collect(out, wx200, 3, shard_size=3)
+    good = {"joints_rad": ds.joints_rad, "points_m": ds.gather("points_m", range(3)),
+            "normals": ds.gather("normals", range(3)), "n_voxels": np.ones(3, np.int32), "ee_m": np.zeros((3, 3))}
+    for field in ("joints_rad", "points_m", "normals"):
+        bad = dict(good)
+        bad[field] = good[field].copy()
+        bad[field][1].flat[0] = np.nan
+        with pytest.raises(SelfModelError, match=f"pose 4: its {field} contain NaN"):
+            write_shard(out, 3, bad)
+    assert [p.name for p in (out / "shards").iterdir()] == [list_shards(out)[0][2].name]
+
+
+def test_full_disk_during_collect(tmp_path, small_rig_json, monkeypatch, capsys):
+    import errno
+
+    from selfmodel.cli import main
+    from selfmodel.data import format as fmt
+
+    real, calls = fmt._save_npy, []
+
+    def fills_the_disk(path, data):
+        calls.append(path)
+        if len(calls) == 9:  # the second shard's second file: half of it, then ENOSPC
+            path.write_bytes(b"\x93NUMPY" + b"\0" * 50)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(path, data)
+
+    monkeypatch.setattr(fmt, "_save_npy", fills_the_disk)
+    out = tmp_path / "d"
+    argv = ["collect", "--out", str(out), "--poses", "6", "--shard-size", "2", "--rig", str(small_rig_json), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("selfmodel: error: cannot write shard poses_0000002_0000004")
+    assert "No space left on device" in err and "2 of 6 poses are saved" in err
+    assert [p.name for p in (out / "shards").iterdir()] == ["poses_0000000_0000002"]  # no partial shard, no temp folder
+    ds = Dataset(out)
+    assert len(ds) == 2 and not ds.verify_checksums()["mismatches"]
+    monkeypatch.setattr(fmt, "_save_npy", real)
+    assert main(argv[:-1] + ["--resume", "--quiet"]) == 0
+    assert len(Dataset(out)) == 6
+
+
+def test_checksums_are_written_with_each_shard_and_verified(tmp_path, small_rig_json, capsys):
+    from selfmodel.cli import main
+
+    out = tmp_path / "d"
+    assert main(["collect", "--out", str(out), "--poses", "4", "--shard-size", "2", "--rig", str(small_rig_json),
+                 "--quiet"]) == 0
+    shard = list_shards(out)[1][2]
+    sums = json.loads((shard / "sha256.json").read_text())["sha256"]
+    import hashlib
+
+    assert sums["points_q.npy"] == hashlib.sha256((shard / "points_q.npy").read_bytes()).hexdigest()
+    assert set(sums) == {p.name for p in shard.iterdir()} - {"sha256.json"}
+    capsys.readouterr()
+    assert main(["info", "--data", str(out), "--verify"]) == 0
+    assert "sha256 of 14 files in 2 shards match" in capsys.readouterr().out
+    # one flipped byte: same size and header, so opening passes; --verify does not
+    f = shard / "normals_q.npy"
+    b = bytearray(f.read_bytes())
+    b[-1] ^= 1
+    f.write_bytes(bytes(b))
+    assert main(["info", "--data", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["info", "--data", str(out), "--verify"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("selfmodel: error: 1 file(s)")
+    assert f"{shard.name}/normals_q.npy" in err
+    # a dataset made before checksums: --verify says so in one line
+    for _, _, d in list_shards(out):
+        (d / "sha256.json").unlink()
+    assert main(["info", "--data", str(out), "--verify"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "carry no checksums" in err

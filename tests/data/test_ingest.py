@@ -476,3 +476,21 @@ def test_existing_dataset_refused_and_kept_when_overwrite_fails(robot, capsys, c
 def test_api_raises_selfmodel_error(robot, tmp_path):
     with pytest.raises(SelfModelError, match="unknown ingest format"):
         ingest_dataset("video", tmp_path, tmp_path / "out", robot)
+
+
+@pytest.mark.parametrize("how", ["absolute", "dotdot", "symlink"])
+def test_manifest_files_outside_the_source_are_refused(capsys, cloud_copy, tmp_path, monkeypatch, how):
+    from selfmodel.data import ingest
+
+    outside = tmp_path / "other"
+    outside.mkdir()
+    shutil.copy(cloud_copy / "p1.ply", outside / "p1.ply")
+    name = {"absolute": str(outside / "p1.ply"), "dotdot": "../other/p1.ply", "symlink": "link.ply"}[how]
+    if how == "symlink":
+        (cloud_copy / "link.ply").symlink_to(outside / "p1.ply")
+    edit_json(cloud_copy / "manifest.json", lambda d: d["poses"][1].update(cloud=name))
+    read = []
+    monkeypatch.setattr(ingest, "read_cloud", lambda path: read.append(path) or pytest.fail("a cloud was read"))
+    line = cli_error(capsys, "cloud", cloud_copy, tmp_path / "out")
+    assert "pose 1" in line and ("absolute path" in line if how == "absolute" else "outside the source folder" in line)
+    assert not read and not (tmp_path / "out").exists()

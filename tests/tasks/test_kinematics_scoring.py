@@ -8,7 +8,8 @@ import torch
 
 from conftest import BOX_ARM_URDF
 from selfmodel.robots import RobotSpec, load_robot
-from selfmodel.tasks.kinematics import DifferentiableOracle, TorchKinematics
+from selfmodel.query.oracle import DifferentiableOracle
+from selfmodel.robots.kinematics import TorchKinematics
 from selfmodel.tasks.problems import Box, box_surface_points, make_tasks, sphere_surface_points
 from selfmodel.tasks.scoring import GroundTruth, densify
 

@@ -29,6 +29,7 @@ class BallRobot(SelfModel):
     dof = 2
     joint_names = ("x", "y")
     bounds_m = (np.array([-1.5, -1.5, 0.0]), np.array([1.5, 1.5, 1.0]))
+    joint_limits_rad = LIMITS
 
     def _sdf(self, p, q):
         self.calls += 1
@@ -135,7 +136,7 @@ def test_timeout_and_bad_start(checker):
 
 
 def test_avoid_on_wx200_oracle(wx200):
-    from selfmodel.tasks.kinematics import DifferentiableOracle
+    from selfmodel.query.oracle import DifferentiableOracle
     from selfmodel.tasks.scoring import GroundTruth
 
     torch.set_num_threads(1)

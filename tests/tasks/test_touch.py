@@ -8,7 +8,7 @@ import torch
 
 from selfmodel.errors import SelfModelError
 from selfmodel.tasks import TouchOptions, touch_any, touch_ee
-from selfmodel.tasks.kinematics import DifferentiableOracle
+from selfmodel.query.oracle import DifferentiableOracle
 from selfmodel.tasks.problems import make_tasks
 from selfmodel.tasks.scoring import GroundTruth
 

@@ -101,7 +101,7 @@ def test_tasks_buttons(wx200):
     v = None
     try:
         try:
-            from selfmodel.tasks.kinematics import DifferentiableOracle
+            from selfmodel.query.oracle import DifferentiableOracle
             model = DifferentiableOracle(wx200)
         except Exception:
             model = OracleSelfModel(wx200)

@@ -124,27 +124,34 @@ def fuse_depth_views(
     fusion: FusionConfig,
     rng: np.random.Generator,
     noise: NoiseConfig | None = None,
-) -> tuple[np.ndarray, np.ndarray, int]:
+    return_camera: bool = False,
+):
     """Fuse depth views into ``fusion.points_per_pose`` world points with outward normals.
 
-    Returns (points (N, 3) float64, normals (N, 3) float64, number of distinct voxels seen)."""
+    Returns (points (N, 3) float64, normals (N, 3) float64, number of distinct voxels seen),
+    and with ``return_camera`` also the index (N,) uint8 of the view that saw each point."""
     lo, hi = np.asarray(bounds_min_m, float), np.asarray(bounds_max_m, float)
-    pts, nrm, eye = [], [], []
-    for v in views:
+    if len(views) > 255:
+        raise SelfModelError(f"at most 255 views can be fused into one pose; got {len(views)}")
+    pts, nrm, eye, cam = [], [], [], []
+    for c, v in enumerate(views):
         p, n = _view_points(v, noise, rng)
         inside = np.all((p >= lo) & (p <= hi), axis=1)
         pts.append(p[inside])
         nrm.append(n[inside])
         eye.append(np.broadcast_to(v.T_world_camera[:3, 3], (int(inside.sum()), 3)))
-    P, N, E = np.concatenate(pts), np.concatenate(nrm), np.concatenate(eye)
+        cam.append(np.full(int(inside.sum()), c, np.uint8))
+    P, N, E, C = np.concatenate(pts), np.concatenate(nrm), np.concatenate(eye), np.concatenate(cam)
     keep = voxel_pick(P, fusion.voxel_m, rng)
-    P, N, E = P[keep], N[keep], E[keep]
+    P, N, E, C = P[keep], N[keep], E[keep], C[keep]
     mode = fusion.normals
     if mode == "auto":
         mode = "cloud" if (noise is not None and noise.enabled) else "image"
     if mode == "cloud" and len(P) >= 3:
         N = cloud_normals(P, E, fusion.cloud_normal_k)
     sel = select_fixed_count(len(P), fusion.points_per_pose, rng)
+    if return_camera:
+        return P[sel], N[sel], len(P), C[sel]
     return P[sel], N[sel], len(P)
 
 

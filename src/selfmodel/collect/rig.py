@@ -123,6 +123,12 @@ class NoiseConfig:
     """Pixels viewed beyond this angle from the surface normal start to drop out."""
     grazing_full_deg: float = 85.0
     """Pixels viewed beyond this angle are always missing."""
+    joint_lag_s: float = 0.0
+    """The joint reading is taken this long before the depth frame while the arm moves (0: in
+    sync). Applies whether or not ``enabled`` is set."""
+    joint_speed_rad_s: float = 0.5
+    """With a lag: each joint moves at a random speed up to this (rad/s, uniform, seeded per
+    pose) when the frame is taken, so the body is seen at ``q + lag * speed``."""
 
 
 @dataclass(frozen=True)

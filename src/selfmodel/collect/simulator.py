@@ -33,6 +33,8 @@ class Observation:
     """(L, 4, 4) ground-truth link frames."""
     ee_m: np.ndarray
     """(3,) ground-truth end-effector point."""
+    camera: np.ndarray | None = None
+    """(N,) uint8: the index of the rig camera that saw each point."""
 
 
 def pose_rng(seed: int, index: int) -> np.random.Generator:
@@ -71,14 +73,24 @@ class Simulator:
         ]
 
     def observe(self, q_rad: np.ndarray, rng: np.random.Generator) -> Observation:
+        """Observe the robot at the commanded (read) joints ``q_rad``. With a joint lag
+        (``rig.noise.joint_lag_s``), the body is rendered where the moving arm is when the frame
+        is taken, ``q + lag * speed``; the observation keeps the reading, and its ground truth
+        (link frames, EE point) is of the rendered body."""
         q = self.robot.check_joints(q_rad)[0]
-        views = self.render(q)
+        q_seen = q
+        lag = self.rig.noise.joint_lag_s
+        if lag > 0:
+            lo_q, hi_q = self.robot.q_lower_rad, self.robot.q_upper_rad
+            speed = rng.uniform(-1.0, 1.0, q.shape) * self.rig.noise.joint_speed_rad_s
+            q_seen = np.clip(q + lag * speed, lo_q, hi_q)
+        views = self.render(q_seen)
         noise = self.rig.noise if self.rig.noise.enabled else None
-        P, N, nv = fuse_depth_views(views, *self.bounds_m, self.rig.fusion, rng, noise)
-        T = self.robot.link_transforms(q)
+        P, N, nv, C = fuse_depth_views(views, *self.bounds_m, self.rig.fusion, rng, noise, return_camera=True)
+        T = self.robot.link_transforms(q_seen)
         Te = T[self.robot.ee_link_index]
         ee = Te[:3, :3] @ self.robot.ee_offset_m + Te[:3, 3]
-        return Observation(q, P, N, nv, T, ee)
+        return Observation(q, P, N, nv, T, ee, C)
 
     def sample_and_observe(self, index: int) -> Observation:
         """Pose ``index`` of the dataset: a valid random configuration, observed."""

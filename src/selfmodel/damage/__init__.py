@@ -9,7 +9,8 @@
 - :mod:`.recover`: fine-tuning on a few new observations into a new run (``selfmodel adapt``);
 - :mod:`.experiment`: the paper's resiliency figure as data (``selfmodel damage-experiment``).
 
-Damaged robots for simulation live in :mod:`selfmodel.collect.damage`.
+Damaged robots live in :mod:`selfmodel.robots.damage` (observed by
+:mod:`selfmodel.collect.damage`; their exact SDF is :func:`selfmodel.query.commanded.damaged_oracle`).
 """
 
 from .detect import Calibration, DetectConfig, Detection, Observations, calibrate, detect

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
+from ..query.base import SelfModel
 
 #: Fewest points an observation must hold to be diagnosed.
 MIN_POINTS = 256
@@ -83,13 +84,13 @@ def subsample(points_m: np.ndarray, n: int, rng: np.random.Generator) -> np.ndar
     return points_m[np.sort(rng.choice(len(points_m), n, replace=False))]
 
 
-def point_errors(model, points_m: np.ndarray, joints_rad: np.ndarray) -> np.ndarray:
+def point_errors(model: SelfModel, points_m: np.ndarray, joints_rad: np.ndarray) -> np.ndarray:
     """``|sdf|`` (N,) of one observation's points at one pose, metres."""
     with torch.no_grad():
         return np.abs(np.asarray(model.sdf(points_m, joints_rad), dtype=np.float64))
 
 
-def prediction_errors(model, obs: Observations, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
+def prediction_errors(model: SelfModel, obs: Observations, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
     """Prediction error (B,) of each observation: mean |sdf| of its points at its commanded joints."""
     out = np.empty(len(obs))
     for i in range(len(obs)):
@@ -117,7 +118,7 @@ class Calibration:
         return asdict(self)
 
 
-def calibrate(model, reference: Observations, cfg: DetectConfig = DetectConfig()) -> Calibration:
+def calibrate(model: SelfModel, reference: Observations, cfg: DetectConfig = DetectConfig()) -> Calibration:
     """The threshold from intact observations (see the module docstring)."""
     if len(reference) < cfg.min_reference:
         raise SelfModelError(
@@ -165,7 +166,7 @@ class Detection:
         return asdict(self)
 
 
-def detect(model, obs: Observations, cal: Calibration, cfg: DetectConfig = DetectConfig(),
+def detect(model: SelfModel, obs: Observations, cal: Calibration, cfg: DetectConfig = DetectConfig(),
            paired_errors_m: np.ndarray | None = None) -> Detection:
     """Compare the observations' prediction errors with the intact reference.
 
@@ -193,7 +194,7 @@ def detect(model, obs: Observations, cal: Calibration, cfg: DetectConfig = Detec
     )
 
 
-def paired_reference(model, obs: Observations, intact_ds, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
+def paired_reference(model: SelfModel, obs: Observations, intact_ds, cfg: DetectConfig = DetectConfig()) -> np.ndarray:
     """(B,) prediction errors on the intact dataset's observations with the same commanded
     joints as ``obs`` (NaN where the intact dataset has none)."""
     Q = intact_ds.joints_rad

@@ -12,37 +12,36 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..data import Dataset
 from ..errors import SelfModelError
+from ..query.base import SelfModel
+from ..robots.damage import damage_of_manifest
 from .detect import MIN_POINTS, DetectConfig, Observations, calibrate, detect, paired_reference
 from .identify import Diagnosis, IdentifyConfig, identify
 
 
-def check_model_data(model, ds, what: str) -> None:
-    """``ds`` must be of the model's robot, joints and scene bounds, with enough points."""
-    from .recover import check_data_for_model
-
-    rec = getattr(model, "record", None)
-    if rec:
-        check_data_for_model(rec, ds, what)
-    else:
-        robot = getattr(model, "robot", None)
-        name = getattr(robot, "name", None)
-        if (name is not None and name != ds.robot_spec.name) or tuple(model.joint_names) != tuple(ds.joint_names):
-            raise SelfModelError(
-                f"{what} {ds.path} is of robot {ds.robot_spec.name!r} ({', '.join(ds.joint_names)}); "
-                f"the model is of {name!r} ({', '.join(model.joint_names)})"
-            )
-        lo, hi = model.bounds_m
-        if not (np.allclose(lo, ds.bounds_m[0], atol=1e-9) and np.allclose(hi, ds.bounds_m[1], atol=1e-9)):
-            raise SelfModelError(f"{what} {ds.path} has other scene bounds than the model")
+def check_model_data(model: SelfModel, ds: Dataset, what: str) -> None:
+    """``ds`` must be of the model's robot, joints, scene bounds and joint limits, with enough points."""
+    name = model.robot_spec.name
+    if name != ds.robot_spec.name or tuple(model.joint_names) != tuple(ds.joint_names):
+        raise SelfModelError(
+            f"{what} {ds.path} is of robot {ds.robot_spec.name!r} ({', '.join(ds.joint_names)}); "
+            f"the model is of {name!r} ({', '.join(model.joint_names)})"
+        )
+    norm = ds.normalizer
+    same = all(np.allclose(a, b, rtol=0.0, atol=1e-9) for a, b in zip(
+        (*model.bounds_m, *model.joint_limits_rad), (norm.bounds_min_m, norm.bounds_max_m, norm.q_lower_rad, norm.q_upper_rad)))
+    if not same:
+        raise SelfModelError(
+            f"{what} {ds.path} has other scene bounds or joint limits than the model "
+            f"(collect damaged robots with --damage: they keep the intact robot's bounds)"
+        )
     if ds.points_per_pose < MIN_POINTS:
         raise SelfModelError(f"{what} {ds.path} has too few points per pose ({ds.points_per_pose}; at least {MIN_POINTS})")
 
 
 def check_intact(ds) -> None:
     """Refuse a dataset that records a damage as the intact reference."""
-    from ..collect.damage import damage_of_manifest
-
     d = damage_of_manifest(ds.manifest)
     if not d.is_intact:
         raise SelfModelError(
@@ -60,7 +59,7 @@ def reference_indices(ds, cfg: DetectConfig) -> list[int]:
 
 
 def diagnose(
-    model,
+    model: SelfModel,
     data,
     intact,
     *,
@@ -75,9 +74,6 @@ def diagnose(
 
     Returns the diagnosis and a JSON-ready record (the diagnosis, the datasets, and the
     damage ``data`` records, for checking)."""
-    from ..collect.damage import damage_of_manifest
-    from ..data import Dataset
-
     ds = data if isinstance(data, Dataset) else Dataset(data)
     ref_ds = intact if isinstance(intact, Dataset) else Dataset(intact)
     check_intact(ref_ds)

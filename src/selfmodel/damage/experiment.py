@@ -22,7 +22,16 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from .._io import atomic_write_bytes, atomic_write_json
+from ..collect.rig import RigConfig
+from ..data import Dataset
+from ..data.collect_job import collect_dataset
 from ..errors import SelfModelError
+from ..query.learned import LearnedSelfModel
+from ..robots.damage import Damage
+from ..run import RunFolder
+from .diagnose import diagnose
+from .recover import AdaptConfig, adapt, poses_for_train_count
 
 DEFAULT_CASES = ("stuck:elbow:90", "stick:0.15:0.01")
 
@@ -55,11 +64,6 @@ class ExperimentConfig:
 
 def collect_case(intact_ds, damage, out: Path, poses: int, seed: int, workers: int = 1, progress: bool = False):
     """Observations of ``intact_ds``'s robot after ``damage`` with the same rig (reused when complete)."""
-    from ..collect.damage import Damage
-    from ..collect.rig import RigConfig
-    from ..data import Dataset
-    from ..data.collect_job import collect_dataset
-
     if isinstance(damage, str):
         damage = Damage.parse(damage)
     if intact_ds.manifest.get("source", "sim") != "sim":
@@ -86,17 +90,9 @@ def _slug(case: str) -> str:
 def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = ExperimentConfig(), *,
                    progress: bool = True, log=print) -> dict:
     """Run every case; returns the record also written to ``out/experiment.json``."""
-    from ..collect.damage import Damage
-    from ..data import Dataset
-    from ..data.format import atomic_write_bytes, atomic_write_json
-    from ..query.learned import LearnedSelfModel
-    from ..train.checkpoint import read_run
-    from .diagnose import diagnose
-    from .recover import AdaptConfig, adapt, poses_for_train_count
-
     run, out = Path(run), Path(out)
-    rec = read_run(run)
-    intact_path = Path(rec.get("dataset", {}).get("path", ""))
+    record = RunFolder(run).read()
+    intact_path = record.dataset_path or Path("")
     if not (intact_path / "dataset.json").exists():
         raise SelfModelError(f"no intact reference: the run's dataset {intact_path} is not on this machine")
     intact = Dataset(intact_path)
@@ -105,7 +101,7 @@ def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = Exp
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
-    model = LearnedSelfModel.load(run)
+    model = LearnedSelfModel.load(run, record=record)
     seed = int(intact.seed)
     result = {"run": str(run.resolve()), "intact_data": str(intact.path), "config": asdict(cfg), "cases": []}
     for case, dmg in zip(cfg.cases, damages):

@@ -40,8 +40,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from ..errors import SelfModelError
-from .detect import Calibration, Detection, Observations, point_errors, subsample
+from ..query.base import SelfModel
+from .detect import Calibration, DetectConfig, Detection, Observations, point_errors, prediction_errors, subsample
 
 
 @dataclass(frozen=True)
@@ -104,24 +104,7 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-def _limits(model, robot_limits):
-    if robot_limits is not None:
-        return np.asarray(robot_limits[0], float), np.asarray(robot_limits[1], float)
-    norm = getattr(model, "normalizer", None)
-    if norm is not None:
-        return np.asarray(norm.q_lower_rad, float), np.asarray(norm.q_upper_rad, float)
-    robot = getattr(model, "robot", None) or getattr(getattr(model, "inner", None), "robot", None)
-    if robot is not None:
-        return robot.q_lower_rad, robot.q_upper_rad
-    raise SelfModelError("the model does not tell its joint limits; pass them")
-
-
-def joint_limits(model) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) joint limits (rad) a self-model knows: the learned model's normalizer, the oracle's robot."""
-    return _limits(model, None)
-
-
-def _scores(model, points: np.ndarray, Q: np.ndarray, cap: float, batch: int) -> np.ndarray:
+def _scores(model: SelfModel, points: np.ndarray, Q: np.ndarray, cap: float, batch: int) -> np.ndarray:
     out = np.empty(len(Q))
     p = torch.as_tensor(points, dtype=torch.float32)
     with torch.no_grad():
@@ -131,7 +114,7 @@ def _scores(model, points: np.ndarray, Q: np.ndarray, cap: float, batch: int) ->
     return out
 
 
-def infer_joints(model, points_m: np.ndarray, q_commanded: np.ndarray, cfg: SearchConfig = SearchConfig(),
+def infer_joints(model: SelfModel, points_m: np.ndarray, q_commanded: np.ndarray, cfg: SearchConfig = SearchConfig(),
                  limits: tuple[np.ndarray, np.ndarray] | None = None, seed: int | None = None,
                  snap_margin_m: float | None = None) -> tuple[np.ndarray, float]:
     """The joints (dof,) that best explain one cloud (N, 3), and their score (truncated mean |sdf|, metres).
@@ -139,7 +122,7 @@ def infer_joints(model, points_m: np.ndarray, q_commanded: np.ndarray, cfg: Sear
     ``snap_margin_m``: afterwards, put back the commanded value of every joint whose own
     departure from it improves the score by less than this (one joint at a time, the least
     useful first): a joint is called off only when that explains clearly more of the cloud."""
-    lo, hi = _limits(model, limits)
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in (limits if limits is not None else model.joint_limits_rad))
     dof = len(lo)
     q0 = np.clip(np.asarray(q_commanded, float), lo, hi)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed if seed is None else seed, 41]))
@@ -207,7 +190,7 @@ def _region_words(last: int, names: tuple[str, ...]) -> str:
     return f"on the part moved by joint {names[last]} (between joints {names[last]} and {names[last + 1]})"
 
 
-def localize(model, points_m: np.ndarray, q: np.ndarray, unexplained_m: float, cfg: IdentifyConfig, seed: int = 0) -> dict | None:
+def localize(model: SelfModel, points_m: np.ndarray, q: np.ndarray, unexplained_m: float, cfg: IdentifyConfig, seed: int = 0) -> dict | None:
     """Localize one observation's unexplained points at joints ``q``; None when there are too few."""
     from scipy.spatial import cKDTree
 
@@ -321,7 +304,7 @@ def _circular_median(a: np.ndarray) -> float:
     return float(_wrap(c + np.median(_wrap(a - c))))
 
 
-def identify(model, obs: Observations, detection: Detection, calibration: Calibration,
+def identify(model: SelfModel, obs: Observations, detection: Detection, calibration: Calibration,
              cfg: IdentifyConfig = IdentifyConfig(), *, run_search: bool | None = None,
              limits: tuple[np.ndarray, np.ndarray] | None = None) -> Diagnosis:
     """Infer every observation's joints, compare them with the commands, and conclude.
@@ -343,8 +326,6 @@ def identify(model, obs: Observations, detection: Detection, calibration: Calibr
                             snap_margin_m=cfg.snap_fraction * cal.median_m)
         Qi.append(q)
     Qi = np.asarray(Qi)
-    from .detect import DetectConfig, prediction_errors
-
     res = prediction_errors(model, Observations(Qi, obs.points_m), DetectConfig())
     delta = _wrap(Qi - obs.joints_rad)
     off = np.abs(delta) > math.radians(cfg.angle_tol_deg)
@@ -396,4 +377,4 @@ def _intact_summary(det: Detection) -> str:
             f"{det.threshold_m * 1e3:.2f} mm)")
 
 
-__all__ = ["Diagnosis", "IdentifyConfig", "Localization", "SearchConfig", "identify", "infer_joints", "joint_limits", "localize"]
+__all__ = ["Diagnosis", "IdentifyConfig", "Localization", "SearchConfig", "identify", "infer_joints", "localize"]

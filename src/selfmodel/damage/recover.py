@@ -30,14 +30,26 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from .._io import atomic_write_json
+from ..data import Dataset
+from ..data.format import make_split
 from ..errors import SelfModelError
+from ..query.evaluate import chamfer_l1
+from ..query.learned import LearnedSelfModel
+from ..query.meshing import model_mesh
+from ..robots.damage import damage_of_manifest, damaged_robot
+from ..run import RunFolder
+from ..train import SampleConfig, preset_config, train
+from ..train.checkpoint import read_run
+from .detect import Observations, prediction_errors
 
-ADAPT_FILE = "adapt.json"
+ADAPT_FILE = RunFolder.ADAPT
 
 
 @dataclass(frozen=True)
@@ -69,8 +81,6 @@ def steps_per_epoch(n_train: int, poses_per_step: int) -> int:
 def poses_for_train_count(n_train: int, seed: int = 0) -> int:
     """The fewest poses a collection with ``seed`` needs for exactly ``n_train`` training poses
     (the split is 18 / 1 / 1 per block of 20)."""
-    from ..data.format import make_split
-
     n = max(1, int(n_train))
     while len(make_split(n, seed)["train"]) < n_train:
         n += 1
@@ -96,8 +106,6 @@ def check_data_for_model(record: dict, ds, what: str = "the dataset") -> None:
 
 def truth_for(ds):
     """A function q_cmd -> true mesh of the body ``ds`` observed (None for recordings without ground truth)."""
-    from ..collect.damage import damage_of_manifest, damaged_robot
-
     if ds.manifest.get("source", "sim") != "sim":
         return None, None
     dmg = damaged_robot(ds.robot, damage_of_manifest(ds.manifest))
@@ -108,9 +116,6 @@ def belief_chamfer(model, qs, targets, resolution: int, samples: int, seed: int)
     """Chamfer-L1 (metres) of the belief mesh at each commanded pose against a target:
     a trimesh (sampled) or an (M, 3) point array. NaN when the belief has no surface."""
     import trimesh
-
-    from ..query.evaluate import chamfer_l1
-    from ..query.meshing import model_mesh
 
     out = []
     for k, (q, tgt) in enumerate(zip(qs, targets)):
@@ -155,22 +160,15 @@ def adapt(
 
     ``eval_data``: the dataset whose held-out poses measure the belief (default ``data``'s
     test and val poses). Returns the record written to ``out/adapt.json``."""
-    import torch
-
-    from ..data import Dataset
-    from ..query.learned import LearnedSelfModel
-    from ..train import train
-    from ..train.checkpoint import read_run
-
     run, out = Path(run), Path(out)
     rec = read_run(run)
     if cfg.epochs < 1 or cfg.report_every < 1:
         raise SelfModelError("--epochs and --report-every must be at least 1")
     if out.resolve() == run.resolve():
         raise SelfModelError(f"--out must be a new run folder: the original run {run} is kept as it is")
-    if out.exists() and (out / "run.json").exists() and not overwrite:
+    if out.exists() and RunFolder(out).exists() and not overwrite:
         raise SelfModelError(f"a run already exists at {out}; use --overwrite to replace it")
-    if out.exists() and not (out / "run.json").exists() and any(out.iterdir()):
+    if out.exists() and not RunFolder(out).exists() and any(out.iterdir()):
         raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
     ds = Dataset(data)
     check_data_for_model(rec, ds, "the new dataset")
@@ -251,26 +249,18 @@ def adapt(
     }
     if dmg is not None:
         dmg.close()
-    from ..data.format import atomic_write_json
-
-    atomic_write_json(out / ADAPT_FILE, result)
+    atomic_write_json(RunFolder(out).adapt, result)
     return result
 
 
 def _obs_error(model, ds, idx) -> float:
     """Mean prediction error (mean |sdf| of the observed points at the commanded joints) on poses ``idx``."""
-    from .detect import Observations, prediction_errors
-
     return float(np.mean(prediction_errors(model, Observations.from_dataset(ds, idx))))
 
 
 def _train_config_of(rec: dict):
     """The original run's training settings (batch shape, loss, samples, lr), as far as this
     version's :class:`selfmodel.train.TrainConfig` knows them."""
-    from dataclasses import fields
-
-    from ..train import SampleConfig, preset_config
-
     base = preset_config(rec["preset"])
     tc = dict(rec.get("train_config") or {})
     known = {f.name for f in fields(base)} - {"preset", "minutes", "steps", "threads", "device", "seed",
@@ -311,7 +301,7 @@ def text(result: dict) -> str:
 
 
 def read_adapt(run_dir: str | Path) -> dict:
-    p = Path(run_dir) / ADAPT_FILE
+    p = RunFolder(run_dir).adapt
     try:
         return json.loads(p.read_text())
     except (OSError, ValueError) as e:

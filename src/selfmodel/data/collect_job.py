@@ -16,17 +16,21 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_json
+from ..collect.damage import damaged_link_names, make_simulator
 from ..collect.rig import RigConfig
 from ..collect.simulator import Simulator
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
 from ..robots import Robot, RobotSpec
+from ..robots.damage import Damage
+from ..robots.robot import urdf_sha256
 from .format import (
     FORMAT,
     VERSION,
     Dataset,
-    atomic_write_json,
     clean_temporary,
+    covered_prefix,
     list_shards,
     make_split,
     missing_ranges,
@@ -88,8 +92,6 @@ def prepare_output(out: Path, *, resume: bool, overwrite: bool) -> bool:
 
 
 def base_manifest(robot: Robot, rig: RigConfig, bounds, seed: int, source: str) -> dict:
-    from ..robots.robot import urdf_sha256
-
     norm = Normalizer(
         bounds_min_m=tuple(map(float, bounds[0])),
         bounds_max_m=tuple(map(float, bounds[1])),
@@ -152,13 +154,12 @@ def _simulate_range(sim: Simulator, start: int, end: int, counter=None) -> dict[
         "n_voxels": np.array([o.n_voxels for o in obs]),
         "ee_m": np.stack([o.ee_m for o in obs]),
         "T_world_link": np.stack([o.T_world_link for o in obs]),
+        "camera": np.stack([o.camera for o in obs]) if all(o.camera is not None for o in obs) else None,
     }
 
 
 def _worker_init(spec_dict: dict, rig_dict: dict, bounds, seed: int, out: str, counter, damage=None) -> None:
     global _SIM, _OUT, _COUNTER
-    from ..collect.damage import Damage, make_simulator
-
     robot = Robot(RobotSpec.from_dict(spec_dict))
     _SIM = make_simulator(robot, RigConfig.from_dict(rig_dict), bounds, seed, Damage.from_dict(damage))
     _OUT, _COUNTER = Path(out), counter
@@ -200,10 +201,8 @@ def collect_dataset(
 ) -> Dataset:
     """Collect ``poses`` observations of ``robot`` into ``out`` and return the dataset.
 
-    ``damage`` (a :class:`selfmodel.collect.damage.Damage`, None: intact) observes the robot
-    after that damage; it is recorded in the manifest (see :mod:`selfmodel.collect.damage`)."""
-    from ..collect.damage import Damage, damaged_link_names, make_simulator
-
+    ``damage`` (a :class:`selfmodel.robots.damage.Damage`, None: intact) observes the robot
+    after that damage; it is recorded in the manifest (see :mod:`selfmodel.robots.damage`)."""
     out = Path(out)
     if poses < 1:
         raise SelfModelError(f"--poses must be at least 1; got {poses}")
@@ -228,7 +227,7 @@ def collect_dataset(
         check_compatible(old, manifest, out)
         clean_temporary(out)
     manifest["target_poses"] = max(int(poses), covered(out)) if resumed else int(poses)
-    atomic_write_json(out / "dataset.json", manifest)
+    _write_json(out / "dataset.json", manifest)
 
     todo = missing_ranges(list_shards(out), poses, shard_size)
     done_before = poses - sum(e - s for s, e in todo)
@@ -266,13 +265,25 @@ def collect_dataset(
         clean_temporary(out)
         have = covered(out)
         raise Interrupted(f"interrupted: {have} of {poses} poses are saved in {out}; continue with --resume") from None
+    except SelfModelError as e:  # e.g. a full disk: the shard being written is removed, whole ones stay
+        bar.close()
+        clean_temporary(out)
+        have = covered(out)
+        raise SelfModelError(f"{e} ({have} of {poses} poses are saved in {out}; continue with --resume)") from None
     finally:
         bar.close()
         if previous_term is not None:
             signal.signal(signal.SIGTERM, previous_term)
     n = covered(out)
-    atomic_write_json(out / "split.json", make_split(n, seed))
+    _write_json(out / "split.json", make_split(n, seed))
     return Dataset(out)
+
+
+def _write_json(path: Path, obj) -> None:
+    try:
+        atomic_write_json(path, obj)
+    except OSError as e:
+        raise SelfModelError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def _raise_on_sigterm():
@@ -290,8 +301,6 @@ def _raise_on_sigterm():
 
 
 def covered(out: Path) -> int:
-    from .format import covered_prefix
-
     return covered_prefix(list_shards(out))
 
 
@@ -311,7 +320,8 @@ def _progress(total: int, initial: int, enabled: bool):
     )
 
 
-def rig_for(robot: Robot, rig_path: str | Path | None = None, noise: bool = False, points_per_pose: int | None = None) -> RigConfig:
+def rig_for(robot: Robot, rig_path: str | Path | None = None, noise: bool = False, points_per_pose: int | None = None,
+            joint_lag_s: float | None = None) -> RigConfig:
     """The rig a collect job uses: a user's JSON, or the paper's (fitted to other robots' bounds)."""
     rig = RigConfig.from_json(rig_path) if rig_path else RigConfig()
     if rig_path is None and robot.spec.bounds_m is None:
@@ -322,6 +332,10 @@ def rig_for(robot: Robot, rig_path: str | Path | None = None, noise: bool = Fals
         if points_per_pose < 1:
             raise SelfModelError(f"--points must be at least 1; got {points_per_pose}")
         rig = replace(rig, fusion=replace(rig.fusion, points_per_pose=int(points_per_pose)))
+    if joint_lag_s:
+        if not (0 < joint_lag_s < 1):
+            raise SelfModelError(f"--joint-lag-s must be between 0 and 1 s; got {joint_lag_s}")
+        rig = replace(rig, noise=replace(rig.noise, joint_lag_s=float(joint_lag_s)))
     rig.validate()
     return rig
 

@@ -19,6 +19,11 @@ Layout (format ``selfmodel-dataset``, version 1)::
           n_voxels.npy              (P,)            int32    distinct 2 mm voxels observed
           ee_m.npy                  (P, 3)          float64  end-effector point (NaN: unknown)
           T_world_link.npy          (P, L, 4, 4)    float32  link frames (only when known)
+          camera.npy                (P, N)          uint8    index into the rig's cameras of
+                                                             the view that saw each point
+                                                             (only when known)
+          sha256.json               the sha256 of each file above, written with the shard
+                                    (``selfmodel info --verify``; absent in older datasets)
 
 Points and normals are quantized on disk (9 bytes a point instead of 24) and returned as
 floats by :class:`Dataset`; :func:`write_shard` takes floats and quantizes them with the
@@ -26,12 +31,18 @@ bounds in the folder's ``dataset.json`` (written first). Every shard is written 
 replaced atomically, so a killed job leaves only whole shards. Shards may have any length;
 together they cover poses 0..n-1 without gaps. Appending adds shards.
 
+Opening a :class:`Dataset` checks every shard file of the covered poses against the manifest
+(present, dtype, shape, size on disk: a truncated, emptied or deleted file is refused at once)
+and refuses NaN or infinite joint angles; :meth:`Dataset.verify_checksums` recomputes the
+sha256 of the files. :func:`write_shard` refuses non-finite joints, points and normals.
+
 The ground truth (``ee_m``, ``T_world_link``) is for evaluation and the end-effector head;
 the self-model never reads it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -40,13 +51,14 @@ import tempfile
 from bisect import bisect_right
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from .._io import read_json_record
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
 from ..robots import Robot, RobotSpec, spec_from_record
+from .ply import write_ply
 
 FORMAT = "selfmodel-dataset"
 VERSION = 1
@@ -56,39 +68,15 @@ FIELDS = ("joints_rad", "points_m", "normals", "n_voxels", "ee_m")
 QUANTIZED = {"points_m": ("points_q", np.uint16), "normals": ("normals_q", np.int8)}
 POINT_LEVELS = 65535
 NORMAL_LEVELS = 127
-OPTIONAL_FIELDS = ("T_world_link",)
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+OPTIONAL_FIELDS = ("T_world_link", "camera")
+#: On-disk dtype of every shard file, by file stem.
+STORED_DTYPES = {"joints_rad": np.float64, "points_q": np.uint16, "normals_q": np.int8, "n_voxels": np.int32,
+                 "ee_m": np.float64, "T_world_link": np.float32, "camera": np.uint8}
+#: The file in each shard that holds the sha256 of its other files (written with the shard).
+CHECKSUMS = "sha256.json"
+CHECKSUM_FORMAT = "selfmodel-shard-checksums"
 SPLIT_BLOCK = 20  # every 20 consecutive poses: 18 train, 1 val, 1 test
 SPLIT_COUNTS = {"train": 18, "val": 1, "test": 1}
-
-
-# ----------------------------------------------------------------------------------------
-# atomic writes
-# ----------------------------------------------------------------------------------------
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that it is either absent/old or complete, never half-written."""
-    path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except FileNotFoundError:
-        raise SelfModelError(f"folder does not exist: {path.parent}") from None
-    except PermissionError:
-        raise SelfModelError(f"cannot write to {path.parent}: permission denied") from None
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give the usual permissions
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def shard_name(start: int, end: int) -> str:
@@ -129,20 +117,28 @@ def write_shard(root: Path, start: int, arrays: dict[str, np.ndarray]) -> Path:
 
     ``arrays`` holds float ``points_m`` (P, N, 3) and ``normals`` (P, N, 3), ``joints_rad``,
     ``n_voxels``, ``ee_m`` and optionally ``T_world_link``; ``root/dataset.json`` must exist
-    (its bounds quantize the points)."""
+    (its bounds quantize the points). Non-finite joints, points or normals are refused before
+    anything is written. The files and their sha256 (``CHECKSUMS``) go into a temporary
+    folder that is renamed into place; a failed write (a full disk) removes it and raises
+    :class:`SelfModelError`."""
     P = len(arrays["joints_rad"])
     for k in FIELDS:
         if k not in arrays:
             raise ValueError(f"shard lacks field {k}")
         if len(arrays[k]) != P:
             raise ValueError(f"shard field {k} has {len(arrays[k])} rows, expected {P}")
+    for k in ("joints_rad", "points_m", "normals"):
+        bad = ~np.isfinite(np.asarray(arrays[k], dtype=np.float64)).reshape(P, -1).all(axis=1)
+        if bad.any():
+            raise SelfModelError(f"refusing to write pose {start + int(np.argmax(bad))}: its {k} contain NaN or infinity")
     quant = Quantizer.of(root)
     shards = Path(root) / "shards"
-    shards.mkdir(parents=True, exist_ok=True)
     final = shards / shard_name(start, start + P)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=shards))
+    tmp = None
     try:
-        dtypes = {"joints_rad": np.float64, "n_voxels": np.int32, "ee_m": np.float64, "T_world_link": np.float32}
+        shards.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=shards))
+        sums = {}
         for k, a in arrays.items():
             if a is None:
                 continue
@@ -151,16 +147,55 @@ def write_shard(root: Path, start: int, arrays: dict[str, np.ndarray]) -> Path:
             elif k == "normals":
                 stem, data = QUANTIZED[k][0], quant.encode_normals(a)
             else:
-                stem, data = k, np.ascontiguousarray(a, dtype=dtypes[k])
-            with open(tmp / f"{stem}.npy", "wb") as f:
-                np.save(f, data)
-                f.flush()
-                os.fsync(f.fileno())
+                stem, data = k, np.ascontiguousarray(a, dtype=STORED_DTYPES[k])
+            sums[f"{stem}.npy"] = _save_npy(tmp / f"{stem}.npy", data)
+        _save_bytes(tmp / CHECKSUMS, (json.dumps({"format": CHECKSUM_FORMAT, "sha256": sums}, indent=1) + "\n").encode())
         os.rename(tmp, final)
+    except OSError as e:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise SelfModelError(f"cannot write shard {final.name} in {shards}: {e.strerror or e}") from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+class _HashingFile:
+    """A binary file that hashes what is written to it (np.save writes through ``write``)."""
+
+    def __init__(self, f):
+        self.f, self.h = f, hashlib.sha256()
+
+    def write(self, b) -> int:
+        self.h.update(b)
+        return self.f.write(b)
+
+
+def _save_npy(path: Path, data: np.ndarray) -> str:
+    """Write ``data`` as ``.npy`` (flushed to disk); returns the file's sha256."""
+    with open(path, "wb") as f:
+        w = _HashingFile(f)
+        np.save(w, data, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+    return w.h.hexdigest()
+
+
+def _save_bytes(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def clean_temporary(root: Path) -> None:
@@ -227,29 +262,6 @@ def make_split(n: int, seed: int) -> dict[str, list[int]]:
 # ----------------------------------------------------------------------------------------
 # the manifest
 # ----------------------------------------------------------------------------------------
-def read_json_record(folder: Path, filename: str, fmt: str, what: str, required: tuple[str, ...]) -> dict:
-    """Read ``folder/filename``, a JSON object whose ``format`` is ``fmt`` and which holds the
-    ``required`` keys; every problem is one clear :class:`SelfModelError` line."""
-    folder = Path(folder)
-    if not folder.exists():
-        raise SelfModelError(f"{what} not found: {folder}")
-    if not folder.is_dir():
-        raise SelfModelError(f"{what} path is not a folder: {folder}")
-    path = folder / filename
-    if not path.exists():
-        raise SelfModelError(f"{folder} is not a selfmodel {what} (no {filename})")
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SelfModelError(f"cannot read {path}: {e}") from None
-    if not isinstance(rec, dict) or rec.get("format") != fmt:
-        raise SelfModelError(f"{path} is not a selfmodel {what} record")
-    for k in required:
-        if k not in rec:
-            raise SelfModelError(f"{path} lacks the field {k!r}")
-    return rec
-
-
 def read_manifest(root: Path) -> dict:
     m = read_json_record(root, "dataset.json", FORMAT, "dataset", ("robot", "normalizer", "link_names", "points_per_pose", "seed"))
     if m.get("version") != VERSION:
@@ -297,6 +309,78 @@ class Dataset:
         self._robot: Robot | None = None
         self._split: dict[str, np.ndarray] | None = None
         self._joints: np.ndarray | None = None
+        self._verify_layout()
+        bad = ~np.isfinite(self.joints_rad).all(axis=1)
+        if bad.any():
+            more = f" (and {int(bad.sum()) - 1} more poses)" if bad.sum() > 1 else ""
+            raise SelfModelError(f"dataset {self.path} is corrupted: the joint angles of pose {int(np.argmax(bad))}{more} "
+                                 "contain NaN or infinity")
+
+    def _expected_files(self, poses: int) -> dict[str, tuple[tuple[int, ...], bool]]:
+        """Every shard file (by stem) of a shard of ``poses`` poses: (shape, required)."""
+        P, N = poses, self.points_per_pose
+        return {
+            "joints_rad": ((P, self.dof), True),
+            "points_q": ((P, N, 3), True),
+            "normals_q": ((P, N, 3), True),
+            "n_voxels": ((P,), True),
+            "ee_m": ((P, 3), True),
+            "T_world_link": ((P, len(self.link_names), 4, 4), False),
+            "camera": ((P, N), False),
+        }
+
+    def _verify_layout(self) -> None:
+        """Check that every shard file exists and that its dtype, shape and size on disk are
+        the manifest's (reads the .npy headers, not the data)."""
+        for s, e, d in self._shards:
+            for stem, (shape, required) in self._expected_files(e - s).items():
+                f = d / f"{stem}.npy"
+                if not f.exists():
+                    if required:
+                        raise SelfModelError(f"dataset shard {d} lacks {f.name}")
+                    continue
+                try:
+                    a = np.load(f, mmap_mode="r", allow_pickle=False)
+                    got_shape, got_dtype, end = a.shape, a.dtype, a.offset + a.nbytes
+                    del a
+                except (ValueError, OSError, EOFError) as err:
+                    raise SelfModelError(f"unreadable or truncated dataset file {f}: {err}") from None
+                if got_dtype != STORED_DTYPES[stem] or got_shape != shape:
+                    raise SelfModelError(f"dataset file {f} holds {got_dtype} {got_shape}; the manifest implies "
+                                         f"{np.dtype(STORED_DTYPES[stem])} {shape}")
+                size = f.stat().st_size
+                if size != end:
+                    raise SelfModelError(f"dataset file {f} is {size} bytes; its header implies {end}")
+
+    def verify_checksums(self) -> dict:
+        """Recompute the sha256 of every shard file and compare with the shard's
+        ``sha256.json`` (written at collection). Returns ``{"shards", "verified_shards",
+        "files", "without_checksums": [shard names], "mismatches": [shard/file]}``."""
+        out = {"shards": len(self._shards), "verified_shards": 0, "files": 0, "without_checksums": [], "mismatches": []}
+        for _, _, d in self._shards:
+            f = d / CHECKSUMS
+            if not f.exists():
+                out["without_checksums"].append(d.name)
+                continue
+            try:
+                rec = json.loads(f.read_text())
+                sums = rec["sha256"] if rec.get("format") == CHECKSUM_FORMAT else None
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError):
+                sums = None
+            if not isinstance(sums, dict):
+                out["mismatches"].append(f"{d.name}/{CHECKSUMS} (unreadable)")
+                continue
+            on_disk = {p.name for p in d.iterdir() if p.name != CHECKSUMS}
+            for name in sorted(on_disk | set(sums)):
+                if name not in sums:
+                    out["mismatches"].append(f"{d.name}/{name} (not in {CHECKSUMS})")
+                elif name not in on_disk:
+                    out["mismatches"].append(f"{d.name}/{name} (missing)")
+                elif _sha256_file(d / name) != sums[name]:
+                    out["mismatches"].append(f"{d.name}/{name}")
+                out["files"] += 1
+            out["verified_shards"] += 1
+        return out
 
     # ----- metadata -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -430,11 +514,14 @@ class Dataset:
     def has_link_transforms(self) -> bool:
         return self._array(0, "T_world_link") is not None
 
+    @property
+    def has_camera_ids(self) -> bool:
+        """Every shard records which rig camera saw each point."""
+        return len(self._shards) > 0 and all(self._array(k, "camera") is not None for k in range(len(self._shards)))
+
     # ----- export -------------------------------------------------------------------------
     def export_ply(self, i: int, path: str | os.PathLike) -> Path:
         """Write pose ``i``'s cloud with normals as a binary PLY file."""
-        from .ply import write_ply
-
         p = self[i]
         return write_ply(path, p.points_m, p.normals)
 

@@ -1,6 +1,6 @@
 """Ingest real recordings into a selfmodel dataset (the same format as simulated collection).
 
-Three source formats (``selfmodel ingest --format ...``; the README shows examples):
+Source formats (``selfmodel ingest --format ...``; docs/ingest.md shows examples):
 
 ``depth``
     ``manifest.json`` lists the cameras (pinhole intrinsics, a ``T_world_camera`` in OpenCV
@@ -20,11 +20,22 @@ Three source formats (``selfmodel ingest --format ...``; the README shows exampl
     holds that pose's geometry (a mesh, sampled evenly on its faces with the face normals, or
     a cloud, as in ``cloud``). The first ``dof`` positions are the joint angles; further joint
     states (the gripper) are ignored.
+``rosbag``
+    A ROS 1 or ROS 2 bag: :mod:`selfmodel.data.rosbag` parses it, and it goes through the same
+    pipeline (:func:`ingest_recording`), as do clouds held in memory
+    (:func:`selfmodel.data.ingest_arrays`).
 
 Every source is validated before anything is written; the dataset is built in a staging
 folder inside ``--out`` and moved into place only when every pose has been fused, so a bad
 file at pose 900 leaves an existing dataset (``--overwrite``) untouched. Ingested datasets
 carry no link transforms, and ``ee_m`` is NaN where the source does not give it.
+
+Non-finite input: a NaN or infinite joint angle refuses the recording; NaN or infinite
+points (or normals) of a source cloud or depth image are missing returns, as sensors mark
+them, and are dropped by the fusion (a cloud with nothing else is refused); nothing
+non-finite is ever written to a shard (:func:`~selfmodel.data.format.write_shard` refuses it).
+Files named by a manifest must lie inside ``--src``: absolute paths, ``..`` and symbolic
+links that lead out of it are refused.
 """
 
 from __future__ import annotations
@@ -44,13 +55,14 @@ from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
 
+from .._io import atomic_write_json
 from ..collect.fusion import DepthView, fuse_clouds, fuse_depth_views
 from ..collect.rig import PIXEL_CENTER_OFFSET, CameraConfig, FusionConfig, RigConfig
 from ..collect.simulator import pose_rng
 from ..errors import SelfModelError
 from ..robots import Robot
 from .collect_job import base_manifest, prepare_output
-from .format import Dataset, atomic_write_json, make_split, read_manifest, write_shard
+from .format import Dataset, make_split, read_manifest, write_shard
 from .ply import read_ply
 
 IngestFormat = Literal["depth", "cloud", "official"]
@@ -116,8 +128,11 @@ class Recording(Protocol):
 
     def observe(
         self, pose: SourcePose, bounds_m: tuple[np.ndarray, np.ndarray], fusion: FusionConfig, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, int]:
-        """Fused points (N, 3), unit outward normals (N, 3) and the distinct voxel count."""
+    ) -> tuple:
+        """Fused points (N, 3), unit outward normals (N, 3) and the distinct voxel count; a
+        recording of depth images adds the index (N,) uint8 of the rig camera (in the order of
+        :meth:`rig_record`'s cameras) that saw each point, which training uses to calibrate the
+        cameras."""
         ...
 
 
@@ -171,10 +186,19 @@ def _positive(value: Any, what: str) -> float:
 
 
 def _source_file(src: Path, name: Any, what: str) -> Path:
-    """A file named by a manifest (relative to the source folder), which must exist."""
+    """A file named by a manifest, relative to the source folder, which must exist and lie
+    inside it (after resolving ``..`` and symbolic links): ingest reads nothing outside ``src``."""
     if not isinstance(name, str) or not name:
         raise SelfModelError(f"{what} must be a file name")
-    path = Path(name) if Path(name).is_absolute() else src / name
+    if Path(name).is_absolute():
+        raise SelfModelError(f"{what} {name!r} is an absolute path: name files relative to the source folder {src}")
+    path = src / name
+    try:
+        inside = path.resolve().is_relative_to(src.resolve())
+    except (OSError, RuntimeError) as e:  # e.g. a symbolic link loop
+        raise SelfModelError(f"{what} {name!r} cannot be resolved: {e}") from None
+    if not inside:
+        raise SelfModelError(f"{what} {name!r} lies outside the source folder {src}; ingest reads only files inside it")
     if not path.is_file():
         raise SelfModelError(f"{what} not found: {path}")
     return path
@@ -483,7 +507,9 @@ class DepthRecording:
                     f"but camera {name} is {cam.camera.width} x {cam.camera.height}"
                 )
             views.append(DepthView(depth_m, cam.camera, cam.T_world_camera, pixel_offset=PIXEL_CENTER_OFFSET))
-        return fuse_depth_views(views, *bounds_m, fusion, rng)
+        P, N, nv, C = fuse_depth_views(views, *bounds_m, fusion, rng, return_camera=True)
+        rig_index = np.array([list(self.cameras).index(name) for name in pose.files], dtype=np.uint8)
+        return P, N, nv, rig_index[C]  # which rig camera saw each point (self-calibration)
 
 
 class CloudRecording:
@@ -673,7 +699,7 @@ def _publish(staging: Path, out: Path, replacing: bool, overwrite: bool) -> None
 
 
 def ingest_dataset(
-    fmt: IngestFormat,
+    fmt: IngestFormat | Literal["rosbag"],
     src: str | os.PathLike,
     out: str | os.PathLike,
     robot: Robot,
@@ -684,20 +710,53 @@ def ingest_dataset(
     overwrite: bool = False,
     shard_size: int = 100,
     progress: bool = True,
+    rosbag=None,
 ) -> Dataset:
-    """Ingest the recording in ``src`` (format ``fmt``: depth, cloud or official) as a
+    """Ingest the recording in ``src`` (format ``fmt``: depth, cloud, official or rosbag) as a
     dataset at ``out`` and return it. ``bounds_m`` is (xmin, ymin, zmin, xmax, ymax, zmax),
-    default the robot's scene bounds; pose ``i`` is fused with the random stream (seed, i)."""
-    out = Path(out)
+    default the robot's scene bounds; pose ``i`` is fused with the random stream (seed, i).
+    ``rosbag`` (a :class:`~selfmodel.data.rosbag.RosbagConfig`) sets up ``fmt="rosbag"``."""
+    if fmt == "rosbag":
+        from .rosbag import RosbagConfig, ingest_rosbag
+
+        return ingest_rosbag(src, out, robot, rosbag or RosbagConfig(), points_per_pose=points_per_pose,
+                             bounds_m=bounds_m, seed=seed, overwrite=overwrite, shard_size=shard_size, progress=progress)
+    if rosbag is not None:
+        raise SelfModelError(f"rosbag settings apply to --format rosbag only, not {fmt}")
     if shard_size < 1:
         raise SelfModelError(f"shard size must be at least 1; got {shard_size}")
     recording = open_recording(fmt, src, robot)
+    return ingest_recording(recording, fmt, str(Path(src).resolve()), out, robot, points_per_pose=points_per_pose,
+                            bounds=_bounds(robot, bounds_m), seed=seed, overwrite=overwrite, shard_size=shard_size,
+                            progress=progress)
+
+
+def ingest_recording(
+    recording: Recording,
+    fmt: str,
+    src_record: str,
+    out: str | os.PathLike,
+    robot: Robot,
+    *,
+    points_per_pose: int | None,
+    bounds: tuple[np.ndarray, np.ndarray],
+    seed: int,
+    overwrite: bool,
+    shard_size: int = 100,
+    progress: bool = True,
+) -> Dataset:
+    """The pipeline every source shares: fuse each pose of a parsed ``recording`` (with the
+    random stream (seed, i)), write the shards into a staging folder inside ``out`` and
+    publish them only when every pose is done. ``src_record`` is what the manifest stores
+    as the source."""
+    out = Path(out)
+    if shard_size < 1:
+        raise SelfModelError(f"shard size must be at least 1; got {shard_size}")
     fusion = _fusion(recording, points_per_pose)
-    bounds = _bounds(robot, bounds_m)
     manifest = base_manifest(robot, RigConfig(fusion=fusion), bounds, seed, recording.source)
     manifest["rig"] = recording.rig_record(fusion)
     manifest["target_poses"] = len(recording.poses)
-    manifest["ingest"] = {"format": fmt, "src": str(Path(src).resolve()), **recording.provenance()}
+    manifest["ingest"] = {"format": fmt, "src": src_record, **recording.provenance()}
 
     replacing, created = _check_output(out, overwrite)
     staging = Path(tempfile.mkdtemp(prefix=".ingest-partial-", dir=out))
@@ -729,15 +788,17 @@ def _fuse_chunk(
     seed: int,
     bar,
 ) -> dict[str, np.ndarray]:
-    points, normals, n_voxels = [], [], []
+    points, normals, n_voxels, cameras = [], [], [], []
     for i, pose in enumerate(poses, start=start):
         try:
-            P, N, nv = recording.observe(pose, bounds_m, fusion, pose_rng(seed, i))
+            # (points, normals, voxels) and, for depth recordings, the rig camera of each point
+            P, N, nv, *C = recording.observe(pose, bounds_m, fusion, pose_rng(seed, i))
         except SelfModelError as e:
             raise SelfModelError(f"{pose.label}: {e}") from None
         points.append(P)
         normals.append(N)
         n_voxels.append(nv)
+        cameras.append(C[0] if C else None)
         bar.update(1)
     return {
         "joints_rad": np.stack([p.joints_rad for p in poses]),
@@ -745,6 +806,7 @@ def _fuse_chunk(
         "normals": np.stack(normals),
         "n_voxels": np.asarray(n_voxels),
         "ee_m": np.stack([p.ee_m for p in poses]),
+        "camera": np.stack(cameras) if all(c is not None for c in cameras) else None,
     }
 
 
@@ -770,6 +832,7 @@ __all__ = [
     "OfficialRecording",
     "SourcePose",
     "ingest_dataset",
+    "ingest_recording",
     "open_recording",
     "orient_outward",
     "read_cloud",

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_bytes
 from ..errors import SelfModelError
-from .format import atomic_write_bytes
 
 
 def write_ply(path: str | os.PathLike, points_m: np.ndarray, normals: np.ndarray | None = None) -> Path:

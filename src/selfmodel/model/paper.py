@@ -124,6 +124,11 @@ class PaperSDFNet(nn.Module):
             raise SelfModelError(f"joints must be (B, {self.dof}), got {tuple(q_net.shape)}")
         return self.kin(q_net)
 
+    def kinematic_features(self, q_net: torch.Tensor) -> torch.Tensor:
+        """The per-pose features a head can read: the kinematic branch's output ``K(q)``,
+        ``(B, dof) -> (B, kinematic_features)`` (the paper's EE head trains on these)."""
+        return self.kinematic(q_net)
+
     def forward_with_features(self, x_net: torch.Tensor, k_feat: torch.Tensor) -> torch.Tensor:
         """SDF from points ``(B, N, 3)`` and precomputed kinematic features ``(B, K)``: ``(B, N)``."""
         if x_net.ndim != 3 or x_net.shape[-1] != 3:

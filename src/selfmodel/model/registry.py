@@ -4,19 +4,19 @@ from __future__ import annotations
 
 from dataclasses import asdict, fields
 
+import torch
 from torch import nn
 
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
 from .fast import FastConfig, FastSDFNet
+from .paper import PaperConfig, PaperSDFNet
 
 
 def _config_class(preset: str):
     if preset == "fast":
         return FastConfig
     if preset == "paper":
-        from .paper import PaperConfig
-
         return PaperConfig
     raise SelfModelError(f"unknown preset {preset!r}; presets: fast, paper")
 
@@ -37,9 +37,5 @@ def build_model(preset: str, normalizer: Normalizer, config: dict | None = None,
     cfg = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_dict.items()})
     if preset == "fast":
         return FastSDFNet(normalizer, cfg, seed=seed)
-    from .paper import PaperSDFNet
-
-    import torch
-
     torch.manual_seed(seed)
     return PaperSDFNet(normalizer.dof, cfg)

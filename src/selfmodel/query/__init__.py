@@ -1,6 +1,6 @@
 """Query a self-model: ``sdf(x, q)`` behind one interface, learned or exact."""
 
 from .base import SelfModel
-from .oracle import OracleSelfModel
+from .oracle import DifferentiableOracle, OracleSelfModel
 
-__all__ = ["OracleSelfModel", "SelfModel"]
+__all__ = ["DifferentiableOracle", "OracleSelfModel", "SelfModel"]

@@ -30,9 +30,8 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
-
-#: Points evaluated per call of the model while meshing.
-MESH_CHUNK_POINTS = 1 << 18
+from ..robots.robot import RobotSpec
+from .meshing import mesh_from_sdf
 
 
 class SelfModel(abc.ABC):
@@ -40,8 +39,9 @@ class SelfModel(abc.ABC):
 
     Subclasses implement :meth:`_sdf` and :meth:`_kinematic_features` on validated torch
     tensors (of :attr:`compute_dtype`, on :attr:`device`) and the properties :attr:`dof`,
-    :attr:`joint_names` and :attr:`bounds_m`; this class does the input checks and the
-    numpy/torch conversions, and builds :meth:`occupied` and :meth:`mesh` on top.
+    :attr:`joint_names`, :attr:`bounds_m` and :attr:`joint_limits_rad` (and, for a model of a
+    named robot, :attr:`robot_spec`); this class does the input checks and the numpy/torch
+    conversions, and builds :meth:`occupied`, :meth:`kinematic_features` and :meth:`mesh` on top.
     """
 
     compute_dtype: torch.dtype = torch.float32
@@ -65,6 +65,20 @@ class SelfModel(abc.ABC):
     @abc.abstractmethod
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         """Scene bounds: (min corner (3,), max corner (3,)) in world metres."""
+
+    @property
+    @abc.abstractmethod
+    def joint_limits_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """Joint limits: (lower (dof,), upper (dof,)) float64 radians, in :attr:`joint_names` order.
+
+        The box the planners and the diagnosis search in (a learned model: its normalizer's
+        limits, the ones it was trained within; the oracle: its robot's)."""
+
+    @property
+    def robot_spec(self) -> RobotSpec:
+        """The robot this model is of (name, URDF, active joints): what datasets are checked
+        against. A model that is of no named robot (a toy) raises :class:`SelfModelError`."""
+        raise SelfModelError(f"{type(self).__name__} does not say which robot it is of")
 
     @abc.abstractmethod
     def _sdf(self, p_world: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -98,26 +112,44 @@ class SelfModel(abc.ABC):
         return self
 
     # ----- queries -----------------------------------------------------------------------------
-    def sdf(self, points_world_m: Any, joints_rad: Any) -> np.ndarray | torch.Tensor:
+    def sdf(self, points_world_m: Any, joints_rad: Any, return_bound: bool = False):
         """Signed distance (metres, negative inside) of world points at joint angles.
 
         Args:
             points_world_m: (N, 3) or (B, N, 3) world points, metres.
             joints_rad: (dof,) or (B, dof) joint angles, radians.
+            return_bound: also return an error bound (metres, same shape): the true signed
+                distance lies within ``sdf +- bound`` for at least the model's calibrated share
+                of points near the body (95% for a learned ``fast`` model; see
+                :mod:`selfmodel.train.evidence`); large where the body was never observed, 0
+                for the exact oracle. The bound is not differentiable.
 
         Returns:
             (B, N), or (N,) for (N, 3) points with (dof,) joints; numpy float64 for numpy
             input, a torch tensor (dtype and device of the torch input) for torch input.
+            With ``return_bound``: a pair ``(sdf, bound)``.
         """
         p_world, q, out = self._prepare(points_world_m, joints_rad)
         B, N = p_world.shape[:2]
         if B == 0 or N == 0:
             d = p_world.new_zeros((B, N))
-        else:
-            d = self._sdf(p_world, q)
-            if d.shape != (B, N):
-                raise RuntimeError(f"{type(self).__name__}._sdf returned shape {tuple(d.shape)}, expected {(B, N)}")
+            return (out(d), out(d.clone())) if return_bound else out(d)
+        if return_bound:
+            d, b = self._sdf_and_bound(p_world, q)
+            return out(d), out(b)
+        d = self._sdf(p_world, q)
+        if d.shape != (B, N):
+            raise RuntimeError(f"{type(self).__name__}._sdf returned shape {tuple(d.shape)}, expected {(B, N)}")
         return out(d)
+
+    def _sdf_and_bound(self, p_world: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(SDF, error bound), both (B, N) metres. Models without a bound raise."""
+        raise SelfModelError(f"{type(self).__name__} has no error bound")
+
+    @property
+    def has_bound(self) -> bool:
+        """Whether :meth:`sdf` can return an error bound (``return_bound=True``)."""
+        return False
 
     def occupied(self, points_world_m: Any, joints_rad: Any, margin: float = 0.0) -> np.ndarray | torch.Tensor:
         """Whether each point is in the body grown by ``margin`` metres (``sdf <= margin``).
@@ -152,50 +184,36 @@ class SelfModel(abc.ABC):
         joints_rad: Any,
         resolution: int = 128,
         bounds: Sequence[Sequence[float]] | None = None,
+        coarse_factor: int = 4,
     ):
-        """The body at one pose as a triangle mesh (world metres), by marching cubes on the SDF.
+        """The body at one pose as a closed triangle mesh (world metres), by marching cubes on
+        the SDF, coarse to fine (:func:`selfmodel.query.meshing.mesh_from_sdf`).
 
         The SDF is sampled on a regular grid with isotropic spacing
-        ``max(hi - lo) / (resolution - 1)`` over ``bounds`` (default :attr:`bounds_m`),
-        in chunks of :data:`MESH_CHUNK_POINTS` points, and padded with one layer of
-        positive values so that a body cut by the bounds still gives a closed surface.
+        ``max(hi - lo) / (resolution - 1)`` over ``bounds`` (default :attr:`bounds_m`), first
+        every ``coarse_factor`` steps, then at full resolution in the coarse cells that can
+        hold the surface; one layer of positive values pads the grid, so that a body cut by
+        the bounds still gives a closed surface.
 
         Args:
             joints_rad: (dof,) or (1, dof) joint angles, radians.
             resolution: samples along the longest side of the bounds (>= 8).
             bounds: (min corner, max corner) in world metres.
+            coarse_factor: fine steps per coarse step (1: dense evaluation).
 
         Returns:
-            trimesh.Trimesh with outward-facing triangles.
+            trimesh.Trimesh whose faces wind counter-clockwise seen from outside (outward
+            normals, positive volume).
         """
-        import trimesh
-        from skimage.measure import marching_cubes
-
         q, _, _ = self._check_joints(joints_rad)
         if q.shape[0] != 1:
             raise SelfModelError(f"mesh takes one pose; got {q.shape[0]} poses")
-        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8:
-            raise SelfModelError(f"mesh resolution must be an integer >= 8; got {resolution!r}")
         lo, hi = self._check_bounds(self.bounds_m if bounds is None else bounds)
-        spacing_m = float(np.max(hi - lo)) / (int(resolution) - 1)
-        counts = (np.ceil((hi - lo) / spacing_m - 1e-9).astype(np.int64) + 1).tolist()
-        total = counts[0] * counts[1] * counts[2]
-        lo_t = torch.as_tensor(lo, dtype=self.compute_dtype, device=self.device)
-        strides = torch.tensor([counts[1] * counts[2], counts[2], 1], device=self.device)
-        sizes = torch.tensor(counts, device=self.device)
-        values = np.empty(total, dtype=np.float32)
-        with torch.no_grad():
-            for start in range(0, total, MESH_CHUNK_POINTS):
-                flat = torch.arange(start, min(start + MESH_CHUNK_POINTS, total), device=self.device)
-                ijk = (flat[:, None] // strides) % sizes
-                p_world = lo_t + ijk.to(self.compute_dtype) * spacing_m
-                values[start : start + len(flat)] = self._sdf(p_world[None], q)[0].cpu().numpy()
-        volume = np.pad(values.reshape(counts), 1, constant_values=spacing_m)
-        if volume.min() > 0.0 or volume.max() < 0.0:
-            raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
-        verts, faces, _, _ = marching_cubes(volume, level=0.0, spacing=(spacing_m,) * 3)
-        verts_world = verts + (lo - spacing_m)
-        return trimesh.Trimesh(verts_world, faces, process=False)
+
+        def sdf(p_world: torch.Tensor) -> torch.Tensor:
+            return self._sdf(p_world[None], q)[0]
+
+        return mesh_from_sdf(sdf, lo, hi, resolution, coarse_factor, device=self.device, dtype=self.compute_dtype)
 
     # ----- input checks ---------------------------------------------------------------------------
     def _to_tensor(self, x: Any, what: str) -> torch.Tensor:

@@ -12,7 +12,15 @@ true surface and at 1-5 cm; occupancy IoU over uniform points; time per mesh.
 rows with the metrics below), and ``summary``: for every metric ``{"mean", "std", "median"}``.
 Metrics (metres unless named otherwise): ``chamfer_true``, ``chamfer_obs``,
 ``nn_chamfer_true``, ``nn_chamfer_obs``, ``random_chamfer_true``, ``random_chamfer_obs``,
-``sdf_mae_near`` (|d| < 1 cm), ``sdf_mae_mid`` (1-5 cm), ``iou`` (0-1), ``mesh_seconds``.
+``sdf_mae_near`` (|d| < 1 cm), ``sdf_mae_mid`` (1-5 cm), ``iou`` (0-1), ``mesh_seconds``, and
+the metrics without a meshing floor (:func:`surface_metrics`): ``surface_abs_sdf`` (mean |belief
+SDF| at samples of the true surface above the floor), ``surface_abs_sdf_p95``,
+``surface_far_share`` (share of those samples where |belief SDF| > 5 mm), ``unseen_share`` (share
+farther than 1 cm from that pose's observed cloud), ``seen_abs_sdf`` and ``unseen_abs_sdf`` (the
+mean |belief SDF| on each part of the split); for a model with an error bound
+(:func:`bound_metrics`, over the SDF-error points): ``bound_coverage`` (share with |true -
+predicted| <= bound), ``bound_mean`` (m), and both for the seen and the unseen surface
+(``bound_coverage_seen``, ``bound_mean_unseen``, ...).
 """
 
 from __future__ import annotations
@@ -25,11 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._io import atomic_write_bytes, atomic_write_json
 from ..data import Dataset
-from ..data.format import atomic_write_json, atomic_write_bytes
 from ..errors import SelfModelError
+from ..run import RunFolder
 from .learned import LearnedSelfModel
 from .meshing import model_mesh
+from .open import run_dataset
+from .oracle import OracleSelfModel
 
 
 @dataclass(frozen=True)
@@ -61,11 +72,54 @@ def chamfer_l1(pred_pts: np.ndarray, target_pts: np.ndarray) -> tuple[float, flo
     return (acc + comp) / 2.0, acc, comp
 
 
+FLOOR_CLEARANCE_M = 0.002
+"""True-surface samples lower than this lie on the floor (the base's underside): no camera can
+see them, and no metric counts them."""
+
+
+def surface_metrics(model, q_rad: np.ndarray, true_points_m: np.ndarray, observed_m: np.ndarray,
+                    far_m: float = 0.005, unseen_m: float = 0.01) -> dict:
+    """Metrics of a belief at samples of the true surface, with no meshing (and so no meshing
+    floor): |belief SDF| there (mean, p95, share above ``far_m``), split into the surface the
+    pose's own cloud shows (within ``unseen_m`` of an observed point) and the rest."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(true_points_m, float)
+    pts = pts[pts[:, 2] > FLOOR_CLEARANCE_M]
+    with torch.no_grad():
+        d = np.abs(np.asarray(model.sdf(pts, q_rad), dtype=np.float64).reshape(-1))
+    unseen = cKDTree(observed_m).query(pts, workers=-1)[0] > unseen_m
+    return {
+        "surface_abs_sdf": float(d.mean()),
+        "surface_abs_sdf_p95": float(np.percentile(d, 95)),
+        "surface_far_share": float((d > far_m).mean()),
+        "unseen_share": float(unseen.mean()),
+        "seen_abs_sdf": float(d[~unseen].mean()) if (~unseen).any() else float("nan"),
+        "unseen_abs_sdf": float(d[unseen].mean()) if unseen.any() else float("nan"),
+    }
+
+
+def bound_metrics(err_m: np.ndarray, bound_m: np.ndarray, base_points_m: np.ndarray, observed_m: np.ndarray,
+                  unseen_m: float = 0.01) -> dict:
+    """How well an error bound holds: the share of points whose true error is within the bound
+    (coverage) and the mean bound, over all points and split by whether the true-surface point
+    each was drawn from lies within ``unseen_m`` of the pose's observed cloud."""
+    from scipy.spatial import cKDTree
+
+    unseen = cKDTree(observed_m).query(base_points_m, workers=-1)[0] > unseen_m
+    ok = err_m <= bound_m
+    out = {"bound_coverage": float(ok.mean()), "bound_mean": float(bound_m.mean())}
+    for name, m in (("seen", ~unseen), ("unseen", unseen)):
+        out[f"bound_coverage_{name}"] = float(ok[m].mean()) if m.any() else float("nan")
+        out[f"bound_mean_{name}"] = float(bound_m[m].mean()) if m.any() else float("nan")
+    return out
+
+
 def check_compatible(model: LearnedSelfModel, ds: Dataset) -> None:
-    rec_robot = model.record.get("robot", {})
-    if rec_robot.get("name") != ds.robot_spec.name or tuple(model.joint_names) != tuple(ds.joint_names):
+    name = model.robot_spec.name
+    if name != ds.robot_spec.name or tuple(model.joint_names) != tuple(ds.joint_names):
         raise SelfModelError(
-            f"this model was trained for robot {rec_robot.get('name')!r} ({', '.join(model.joint_names)}); "
+            f"this model was trained for robot {name!r} ({', '.join(model.joint_names)}); "
             f"the dataset {ds.path} is of {ds.robot_spec.name!r} ({', '.join(ds.joint_names)})"
         )
     if model.normalizer.to_dict() != ds.normalizer.to_dict():
@@ -76,15 +130,13 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
     import trimesh
     from tqdm import tqdm
 
-    from .oracle import OracleSelfModel
-
     run_dir = Path(run_dir)
     model = LearnedSelfModel.load(run_dir)
-    ds = Dataset(data or model.record["dataset"]["path"])
+    ds = Dataset(data) if data is not None else run_dataset(model.record)
     check_compatible(model, ds)
     if cfg.split not in ("train", "val", "test"):
         raise SelfModelError(f"unknown split {cfg.split!r}; use train, val or test")
-    split = model.record["split"]
+    split = model.record.split
     idx = np.asarray(split[cfg.split], dtype=np.int64)
     idx = idx[idx < len(ds)]
     if cfg.poses is not None:
@@ -120,6 +172,7 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         row["nn_chamfer_obs"] = chamfer_l1(nn_pts, obs)[0]
         row["random_chamfer_true"] = chamfer_l1(rnd_pts, true_s)[0]
         row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
+        row.update(surface_metrics(model, q, true_s, obs))
         # SDF error against the exact oracle near the true surface
         k = rng.integers(0, len(true_s), cfg.sdf_samples)
         offs = rng.uniform(-0.05, 0.05, cfg.sdf_samples)
@@ -127,8 +180,13 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         p = np.clip(p, lo, hi)
         with torch.no_grad():
             d_true = np.asarray(oracle.sdf(p, q))
-            d_model = np.asarray(model.sdf(p, q))
+            if model.has_bound:
+                d_model, bound = (np.asarray(a) for a in model.sdf(p, q, return_bound=True))
+            else:
+                d_model = np.asarray(model.sdf(p, q))
         err = np.abs(d_model - d_true)
+        if model.has_bound:
+            row.update(bound_metrics(err, bound, true_s[k], obs))
         near, mid = np.abs(d_true) < 0.01, (np.abs(d_true) >= 0.01) & (np.abs(d_true) < 0.05)
         row["sdf_mae_near"] = float(err[near].mean()) if near.any() else float("nan")
         row["sdf_mae_mid"] = float(err[mid].mean()) if mid.any() else float("nan")
@@ -150,9 +208,9 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
     }
     result = {"run": str(run_dir), "dataset": str(ds.path), "split": cfg.split, "poses": idx.tolist(),
               "config": asdict(cfg), "per_pose": rows, "summary": summary,
-              "preset": model.preset, "train_status": model.record.get("status")}
-    atomic_write_json(run_dir / "eval.json", result)
-    atomic_write_bytes(run_dir / "eval.md", markdown_table(result).encode())
+              "preset": model.preset, "train_status": model.record.raw["status"]}
+    atomic_write_json(RunFolder(run_dir).eval_json, result)
+    atomic_write_bytes(RunFolder(run_dir).eval_md, markdown_table(result).encode())
     return result
 
 
@@ -175,8 +233,22 @@ def markdown_table(result: dict) -> str:
         f"{mm('sdf_mae_mid')} mm at 1-5 cm. Occupancy IoU {s['iou']['mean']:.3f}. "
         f"Mesh time {s['mesh_seconds']['mean']:.2f} s per pose.",
         "",
+        f"Without meshing, at samples of the true surface above the floor: mean |belief SDF| "
+        f"{mm('surface_abs_sdf')} mm (p95 {mm('surface_abs_sdf_p95')} mm); "
+        f"{100 * s['surface_far_share']['mean']:.1f}% farther than 5 mm from the belief. "
+        f"{100 * s['unseen_share']['mean']:.1f}% of that surface is more than 1 cm from the pose's own cloud: "
+        f"|belief SDF| {mm('unseen_abs_sdf')} mm there, {mm('seen_abs_sdf')} mm on the seen surface.",
+        "",
     ]
+    if "bound_coverage" in s:
+        lines += [
+            f"Error bound (points within 5 cm of the true surface): |true - predicted| <= bound for "
+            f"{100 * s['bound_coverage']['mean']:.1f}% ({100 * s['bound_coverage_seen']['mean']:.1f}% on the seen "
+            f"surface, {100 * s['bound_coverage_unseen']['mean']:.1f}% on the unseen); mean bound {mm('bound_mean')} mm "
+            f"(seen {mm('bound_mean_seen')}, unseen {mm('bound_mean_unseen')}).",
+            "",
+        ]
     return "\n".join(lines)
 
 
-__all__ = ["EvalConfig", "chamfer_l1", "evaluate", "markdown_table"]
+__all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "surface_metrics"]

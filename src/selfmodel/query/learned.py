@@ -8,7 +8,12 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
+from ..model.registry import build_model
 from ..normalizer import Normalizer
+from ..robots.robot import RobotSpec
+from ..run import RunFolder, RunRecord
+from ..train.checkpoint import load_tensors
+from ..train.evidence import Evidence, gap
 from .base import SelfModel
 
 
@@ -22,10 +27,13 @@ class LearnedSelfModel(SelfModel):
 
     :meth:`kinematic_features` is the network's per-pose branch: for ``fast`` the poses of
     its learned rigid parts (12 numbers a part), for ``paper`` the 128 outputs of the
-    kinematic network.
+    kinematic network. :attr:`joint_limits_rad` are the normalizer's (the limits it was
+    trained within); :attr:`record` is the run's record (None for a network not loaded from a
+    run folder).
     """
 
-    def __init__(self, net: torch.nn.Module, normalizer: Normalizer, joint_names, preset: str, record: dict | None = None):
+    def __init__(self, net: torch.nn.Module, normalizer: Normalizer, joint_names, preset: str,
+                 record: RunRecord | None = None):
         super().__init__()
         self.net = net.eval()
         for p in self.net.parameters():
@@ -33,31 +41,35 @@ class LearnedSelfModel(SelfModel):
         self.normalizer = normalizer
         self._joint_names = tuple(joint_names)
         self.preset = preset
-        self.record = record or {}
+        self.record = record
         lo = torch.tensor(normalizer.bounds_min_m, dtype=torch.float32)
         hi = torch.tensor(normalizer.bounds_max_m, dtype=torch.float32)
         self._lo, self._hi = lo, hi
+        self.evidence: Evidence | None = None
+        """Where the body was seen and the calibrated error bound (fast runs; None: no bound)."""
 
     # ----- loading ------------------------------------------------------------------------
     @classmethod
-    def load(cls, run_dir: str | Path, device: str = "cpu") -> "LearnedSelfModel":
-        from ..model.registry import build_model
-        from ..train.checkpoint import load_tensors, read_run
-
-        run_dir = Path(run_dir)
-        rec = read_run(run_dir)
-        norm = Normalizer.from_dict(rec["normalizer"])
-        net = build_model(rec["preset"], norm, rec["model_config"])
-        state = load_tensors(run_dir / "weights.safetensors")
+    def load(cls, run_dir: str | Path, device: str = "cpu", record: RunRecord | None = None) -> "LearnedSelfModel":
+        """The model of the run folder ``run_dir`` (``record``: its run.json, when already read)."""
+        run = RunFolder(run_dir)
+        rec = record if record is not None else run.read()
+        net = build_model(rec.preset, rec.normalizer, rec.model_config)
+        state = load_tensors(run.weights)
         try:
             net.load_state_dict(state)
         except RuntimeError as e:
             first = str(e).splitlines()[0] if str(e) else "mismatched tensors"
-            raise SelfModelError(f"weights in {run_dir} do not fit the {rec['preset']} model: {first}") from None
+            raise SelfModelError(f"weights in {run.path} do not fit the {rec.preset} model: {first}") from None
         for k, v in state.items():
             if v.is_floating_point() and not torch.isfinite(v).all():
-                raise SelfModelError(f"weights in {run_dir} are corrupted: {k} holds NaN or infinity")
-        model = cls(net, norm, rec.get("joint_names") or rec["robot"]["active_joints"], rec["preset"], rec)
+                raise SelfModelError(f"weights in {run.path} are corrupted: {k} holds NaN or infinity")
+        model = cls(net, rec.normalizer, rec.joint_names, rec.preset, rec)
+        if run.evidence.exists():
+            try:
+                model.evidence = Evidence.from_state(load_tensors(run.evidence))
+            except (KeyError, IndexError, RuntimeError) as e:
+                raise SelfModelError(f"the evidence file {run.evidence} is damaged: {str(e).splitlines()[0]}") from None
         return model.to(device)
 
     # ----- SelfModel ----------------------------------------------------------------------
@@ -73,7 +85,38 @@ class LearnedSelfModel(SelfModel):
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self.normalizer.bounds_min_m), np.asarray(self.normalizer.bounds_max_m)
 
+    @property
+    def joint_limits_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        return (np.array(self.normalizer.q_lower_rad, dtype=np.float64),
+                np.array(self.normalizer.q_upper_rad, dtype=np.float64))
+
+    @property
+    def robot_spec(self) -> RobotSpec:
+        if self.record is None:
+            raise SelfModelError("this learned model was not loaded from a run folder: it does not say which robot it is of")
+        return self.record.robot
+
+    @property
+    def has_bound(self) -> bool:
+        return self.evidence is not None
+
+    def _sdf_and_bound(self, p_world: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.evidence is None:
+            raise SelfModelError("this model has no error bound (a paper-preset run, or a run trained before bounds "
+                                 "existed: train it again, or continue it with --resume)")
+        lo, hi = self._lo.to(p_world.dtype), self._hi.to(p_world.dtype)
+        p_in = torch.maximum(torch.minimum(p_world, hi), lo)
+        outside = (p_world - p_in).norm(dim=-1)
+        x_net = self.normalizer.points_to_net(p_in).float()
+        q_net = self.normalizer.joints_to_net(q).float()
+        d_net, g = gap(self.net, self.evidence, x_net, q_net)
+        d = self.normalizer.distance_to_world(d_net.to(p_world.dtype)) + outside
+        b = self.normalizer.distance_to_world(self.evidence.bound(g)).to(p_world.dtype)
+        return d, b
+
     def _move_to(self, device: torch.device) -> None:
+        if self.evidence is not None:
+            self.evidence.to(device)
         self.net.to(device)
         self._lo, self._hi = self._lo.to(device), self._hi.to(device)
 
@@ -87,7 +130,4 @@ class LearnedSelfModel(SelfModel):
         return d + outside
 
     def _kinematic_features(self, q: torch.Tensor) -> torch.Tensor:
-        q_net = self.normalizer.joints_to_net(q).float()
-        if hasattr(self.net, "kinematic_features"):
-            return self.net.kinematic_features(q_net)
-        return self.net.kinematic(q_net)
+        return self.net.kinematic_features(self.normalizer.joints_to_net(q).float())

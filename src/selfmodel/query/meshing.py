@@ -10,24 +10,31 @@ SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 
 from ..errors import SelfModelError
 
+if TYPE_CHECKING:
+    from .base import SelfModel
+
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
 """Signed distance (M,) metres of world points (M, 3) metres, one fixed pose."""
 
 CHUNK = 1 << 18
+"""Points evaluated per call of the SDF."""
 
 
-def _eval(sdf: SdfFn, p: torch.Tensor) -> torch.Tensor:
-    out = torch.empty(len(p), dtype=torch.float32)
+def _eval(sdf: SdfFn, lo: np.ndarray, step: float, idx: np.ndarray, dtype: torch.dtype, device) -> np.ndarray:
+    """SDF (float32) at the grid points ``lo + idx * step`` (idx: (M, 3) integers), in chunks."""
+    out = np.empty(len(idx), dtype=np.float32)
+    lo_t = torch.as_tensor(lo, dtype=torch.float64)
     with torch.no_grad():
-        for s in range(0, len(p), CHUNK):
-            out[s : s + CHUNK] = sdf(p[s : s + CHUNK]).float().cpu()
+        for s in range(0, len(idx), CHUNK):
+            p = lo_t + torch.from_numpy(idx[s : s + CHUNK]).to(torch.float64) * step
+            out[s : s + CHUNK] = sdf(p.to(device=device, dtype=dtype)).float().cpu().numpy()
     return out
 
 
@@ -39,28 +46,34 @@ def mesh_from_sdf(
     coarse_factor: int = 4,
     safety: float = 1.5,
     device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
 ):
-    """Triangle mesh (trimesh, world metres, outward faces) of the zero level set.
+    """Triangle mesh (trimesh, world metres) of the zero level set of ``sdf`` (negative inside).
 
-    ``resolution``: fine samples along the longest side of the bounds; ``coarse_factor``:
-    fine steps per coarse step (1: plain dense evaluation)."""
+    The faces wind counter-clockwise seen from outside, so the normals point out of the body
+    and the volume is positive. The grid is isotropic, ``max(hi - lo) / (resolution - 1)``
+    apart, and padded with one layer of positive values, so that a body cut by the bounds
+    still gives a closed surface.
+
+    ``resolution``: fine samples along the longest side of the bounds (>= 8);
+    ``coarse_factor``: fine steps per coarse step (1: plain dense evaluation); ``dtype``,
+    ``device``: of the points handed to ``sdf``."""
     import trimesh
     from skimage.measure import marching_cubes
 
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8:
+        raise SelfModelError(f"mesh resolution must be an integer >= 8; got {resolution!r}")
+    if isinstance(coarse_factor, bool) or not isinstance(coarse_factor, (int, np.integer)) or coarse_factor < 1:
+        raise SelfModelError(f"coarse_factor must be an integer >= 1; got {coarse_factor!r}")
     lo, hi = np.asarray(bounds_min_m, np.float64), np.asarray(bounds_max_m, np.float64)
-    if resolution < 8:
-        raise SelfModelError(f"mesh resolution must be >= 8; got {resolution}")
-    f = max(1, int(coarse_factor))
-    h = float(np.max(hi - lo)) / (resolution - 1)
+    f = int(coarse_factor)
+    h = float(np.max(hi - lo)) / (int(resolution) - 1)
     nc = np.ceil((hi - lo) / (h * f) - 1e-9).astype(int) + 1  # coarse vertices per axis
     nf = (nc - 1) * f + 1  # fine vertices per axis
 
-    def grid_points(idx: np.ndarray, step: float) -> torch.Tensor:
-        return torch.as_tensor(lo + idx * step, dtype=torch.float32, device=device)
-
     # coarse pass
     ci = np.stack(np.meshgrid(*[np.arange(n) for n in nc], indexing="ij"), -1).reshape(-1, 3)
-    vc = _eval(sdf, grid_points(ci, h * f)).numpy().reshape(nc)
+    vc = _eval(sdf, lo, h * f, ci, dtype, device).reshape(nc)
     if f == 1:
         vol = vc
         mask = None
@@ -81,25 +94,20 @@ def mesh_from_sdf(
                     mask[a : a + (nc[0] - 1) * f : f, b : b + (nc[1] - 1) * f : f, c : c + (nc[2] - 1) * f : f] |= marked
         fi = np.argwhere(mask)
         if len(fi):
-            vol[mask] = _eval(sdf, grid_points(fi, h)).numpy()
+            vol[mask] = _eval(sdf, lo, h, fi, dtype, device)
     padded = np.pad(vol, 1, constant_values=h)
     if padded.min() > 0 or padded.max() < 0:
         raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
     kw = {}
     if mask is not None:
         kw["mask"] = np.pad(mask, 1, constant_values=True)
-    verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), **kw)
-    return trimesh.Trimesh(verts + (lo - h), faces[:, ::-1], process=False)
+    # gradient_direction "descent": the values fall towards the body (an SDF's do), so the
+    # faces wind counter-clockwise seen from outside; do not reverse them
+    verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), gradient_direction="descent", **kw)
+    return trimesh.Trimesh(verts + (lo - h), faces, process=False)
 
 
-def model_mesh(model, joints_rad, resolution: int = 256, coarse_factor: int = 4):
-    """The belief mesh of a :class:`SelfModel` at one pose (coarse to fine)."""
-    q, _, _ = model._check_joints(joints_rad)
-    if q.shape[0] != 1:
-        raise SelfModelError(f"a mesh takes one pose; got {q.shape[0]}")
-
-    def sdf(p: torch.Tensor) -> torch.Tensor:
-        return model._sdf(p[None].to(model.compute_dtype), q)[0]
-
-    lo, hi = model.bounds_m
-    return mesh_from_sdf(sdf, lo, hi, resolution, coarse_factor, device=model.device)
+def model_mesh(model: SelfModel, joints_rad, resolution: int = 256, coarse_factor: int = 4):
+    """The belief mesh of a :class:`SelfModel` at one pose: :meth:`SelfModel.mesh` (the same
+    coarse-to-fine mesher, outward faces), with this module's default resolution."""
+    return model.mesh(joints_rad, resolution=resolution, coarse_factor=coarse_factor)

@@ -16,6 +16,9 @@ interpolated trilinearly; :data:`MESH_GRID_ACCURACY` records what that costs.
 
 Gradients: differentiable w.r.t. the points (unit norm almost everywhere on the primitive
 path), not w.r.t. the joints (the link frames come from PyBullet as numpy).
+:class:`DifferentiableOracle` is the same SDF with the link frames of
+:class:`~selfmodel.robots.kinematics.TorchKinematics` (exact forward kinematics in torch):
+differentiable w.r.t. the joints too, and batched over poses; the planning tasks run on it.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
-from ..robots.robot import Robot
+from ..robots.kinematics import TorchKinematics
+from ..robots.robot import Robot, RobotSpec
 from .base import SelfModel
 
 #: Version of the grid algorithm; part of every cache key.
@@ -500,6 +504,14 @@ class OracleSelfModel(SelfModel):
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         return self.robot.scene_bounds()
 
+    @property
+    def joint_limits_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.robot.q_lower_rad, dtype=np.float64), np.array(self.robot.q_upper_rad, dtype=np.float64)
+
+    @property
+    def robot_spec(self) -> RobotSpec:
+        return self.robot.spec
+
     def link_transforms(self, q: torch.Tensor) -> torch.Tensor:
         """``T_world_link`` (B, L, 4, 4) of joints ``q`` (B, dof), from PyBullet (not differentiable)."""
         T = self.robot.link_transforms(q.detach().cpu().numpy().astype(np.float64))
@@ -508,6 +520,15 @@ class OracleSelfModel(SelfModel):
     def _kinematic_features(self, q: torch.Tensor) -> torch.Tensor:
         T_world_link = self.link_transforms(q)
         return T_world_link[..., :3, :].reshape(q.shape[0], -1)
+
+    @property
+    def has_bound(self) -> bool:
+        return True
+
+    def _sdf_and_bound(self, p_world: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The exact SDF has no error (primitives; a mesh link's grid is exact to its spacing)."""
+        d = self._sdf(p_world, q)
+        return d, torch.zeros_like(d)
 
     def _sdf(self, p_world: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         T_world_link = self.link_transforms(q)
@@ -557,3 +578,30 @@ class OracleSelfModel(SelfModel):
 
     def __repr__(self) -> str:
         return f"OracleSelfModel({self.robot.name}, dof={self.dof}, device={self.device})"
+
+
+class DifferentiableOracle(OracleSelfModel):
+    """:class:`OracleSelfModel` whose link frames come from :class:`TorchKinematics`: the same
+    exact SDF, now differentiable w.r.t. the joints as well as the points, and batched over
+    poses without a PyBullet call per pose.
+
+    It also has :meth:`ee_position` (exact, differentiable), the oracle's "end-effector head".
+    """
+
+    def __init__(self, robot: Robot, **kwargs) -> None:
+        super().__init__(robot, **kwargs)
+        self.kinematics = TorchKinematics(robot, dtype=self.compute_dtype)
+
+    def _move_to(self, device: torch.device) -> None:
+        super()._move_to(device)
+        self.kinematics.to(device)
+
+    def link_transforms(self, q: torch.Tensor) -> torch.Tensor:
+        return self.kinematics.link_transforms(q.to(self.compute_dtype))
+
+    def ee_position(self, q: torch.Tensor) -> torch.Tensor:
+        """Exact end-effector point (B, 3), world metres; torch in, torch out (differentiable)."""
+        return self.kinematics.ee_position(q.to(device=self.device, dtype=self.compute_dtype))
+
+    def __repr__(self) -> str:
+        return f"DifferentiableOracle({self.robot.name}, dof={self.dof}, device={self.device})"

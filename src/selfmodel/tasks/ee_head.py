@@ -34,12 +34,19 @@ import numpy as np
 import torch
 from torch import nn
 
+from .._io import atomic_write_json
+from ..data import Dataset
 from ..errors import SelfModelError
-from ..normalizer import Normalizer
+from ..model.registry import build_model
+from ..model.siren import SineLayer, siren_init_
+from ..query.learned import LearnedSelfModel
+from ..query.oracle import DifferentiableOracle
+from ..run import RunFolder, RunRecord
+from ..train.checkpoint import load_tensors_with_metadata, save_tensors
 
-HEAD_FILE = "ee_head.safetensors"
-SCRATCH_FILE = "ee_scratch.safetensors"
-REPORT_FILE = "ee_head.json"
+HEAD_FILE = RunFolder.EE_HEAD
+SCRATCH_FILE = RunFolder.EE_SCRATCH
+REPORT_FILE = RunFolder.EE_REPORT
 
 
 @dataclass(frozen=True)
@@ -74,8 +81,6 @@ class EEHeadNet(nn.Module):
 
     def __init__(self, in_features: int, hidden: int = 64, kind: str = "siren", w0: float = 30.0) -> None:
         super().__init__()
-        from ..model.siren import SineLayer, siren_init_
-
         self.kind = kind
         if kind == "siren":
             self.layers = nn.Sequential(SineLayer(in_features, hidden, w0), siren_init_(nn.Linear(hidden, 3), w0, False))
@@ -92,20 +97,14 @@ def head_kind(preset: str) -> str:
     return "siren" if preset == "paper" else "mlp"
 
 
-def _kinematic_fn(net: nn.Module):
-    return net.kinematic_features if hasattr(net, "kinematic_features") else net.kinematic
-
-
-def _run_data(run_dir: Path, data: Path | None):
-    from ..data import Dataset
-    from ..train.checkpoint import read_run
-
-    rec = read_run(run_dir)
-    path = Path(data) if data is not None else Path(rec.get("dataset", {}).get("path", ""))
+def run_ee_data(run_dir: Path, data: Path | None, record: RunRecord | None = None):
+    """(record, normalizer, joints by split, true EE points by split) of a run's dataset."""
+    rec = record if record is not None else RunFolder(run_dir).read()
+    path = Path(data) if data is not None else (rec.dataset_path or Path(""))
     if not (path / "dataset.json").exists():
         raise SelfModelError(f"the dataset of run {run_dir} is not at {path}; pass --data")
     ds = Dataset(path)
-    split = {k: np.asarray(v, dtype=np.int64) for k, v in rec["split"].items()}
+    split = {k: np.asarray(v, dtype=np.int64) for k, v in rec.split.items()}
     for k in ("train", "test"):
         if len(split.get(k, [])) == 0:
             raise SelfModelError(f"run {run_dir} has no {k} poses in its split")
@@ -113,7 +112,7 @@ def _run_data(run_dir: Path, data: Path | None):
     if any(not np.all(np.isfinite(v)) for v in ee.values()):
         raise SelfModelError(f"dataset {path} does not know the end-effector point of every pose (ee_m is NaN)")
     q = {k: ds.joints_rad[split[k]] for k in ee}
-    return rec, Normalizer.from_dict(rec["normalizer"]), q, ee
+    return rec, rec.normalizer, q, ee
 
 
 def _fit(params, predict, x_train, y_train, steps: int, lr: float) -> float:
@@ -138,13 +137,9 @@ def _errors(pred_world: np.ndarray, ee: np.ndarray) -> dict:
 def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConfig(), data=None) -> dict:
     """Train the EE head of a run (``scratch=False``) or the scratch baseline (``True``) and save
     it in the run folder. Returns the report: test (and train) EE errors in metres, settings, time."""
-    from ..model.registry import build_model
-    from ..query.learned import LearnedSelfModel
-    from ..train.checkpoint import save_tensors
-
-    run_dir = Path(run_dir)
-    rec, norm, q, ee = _run_data(run_dir, data)
-    preset = rec["preset"]
+    run = RunFolder(run_dir)
+    rec, norm, q, ee = run_ee_data(run.path, data)
+    preset = rec.preset
     kind = head_kind(preset)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
@@ -154,7 +149,7 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
         y = {k: torch.as_tensor(norm.points_to_net(v), dtype=torch.float32) for k, v in ee.items()}
         q_net = {k: torch.as_tensor(norm.joints_to_net(v), dtype=torch.float32) for k, v in q.items()}
         if not scratch:
-            model = LearnedSelfModel.load(run_dir)
+            model = LearnedSelfModel.load(run.path, record=rec)
             with torch.no_grad():
                 feats = {k: model.kinematic_features(torch.as_tensor(v, dtype=torch.float32)).float() for k, v in q.items()}
             head = EEHeadNet(feats["train"].shape[1], cfg.hidden, kind)
@@ -164,8 +159,8 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
             tensors = {f"head.{k}": v for k, v in head.state_dict().items()}
             n_features = feats["train"].shape[1]
         else:
-            net = build_model(preset, norm, rec["model_config"], seed=cfg.seed)
-            kin = _kinematic_fn(net)
+            net = build_model(preset, norm, rec.model_config, seed=cfg.seed)
+            kin = net.kinematic_features
             with torch.no_grad():
                 n_features = kin(q_net["train"][:1]).shape[1]
             head = EEHeadNet(n_features, cfg.hidden, kind)
@@ -192,15 +187,13 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
         "errors": {k: _errors(pred[k], ee[k]) for k in pred},
     }
     meta = {"format": "selfmodel-ee-head", "version": "1", "report": json.dumps(report)}
-    save_tensors(run_dir / (SCRATCH_FILE if scratch else HEAD_FILE), tensors, metadata=meta)
-    _update_report(run_dir, report)
+    save_tensors(run.ee_file(scratch), tensors, metadata=meta)
+    _update_report(run, report)
     return report
 
 
-def _update_report(run_dir: Path, report: dict) -> None:
-    from ..data.format import atomic_write_json
-
-    path = run_dir / REPORT_FILE
+def _update_report(run: RunFolder, report: dict) -> None:
+    path = run.ee_report
     try:
         old = json.loads(path.read_text()) if path.exists() else {}
     except (OSError, ValueError):
@@ -225,20 +218,18 @@ class EEPredictor:
         return self._fn(q_rad)
 
     @classmethod
-    def exact(cls, oracle) -> "EEPredictor":
-        """The exact EE point of a :class:`~selfmodel.tasks.kinematics.DifferentiableOracle`."""
+    def exact(cls, oracle: DifferentiableOracle) -> "EEPredictor":
+        """The exact EE point of a :class:`~selfmodel.query.oracle.DifferentiableOracle`."""
         return cls(oracle.ee_position, "exact")
 
     @classmethod
-    def from_run(cls, run_dir, model=None, scratch: bool = False) -> "EEPredictor":
+    def from_run(cls, run_dir, model: LearnedSelfModel | None = None, scratch: bool = False,
+                 record: RunRecord | None = None) -> "EEPredictor":
         """Load ``ee_head.safetensors`` (on ``model``, default the run's LearnedSelfModel) or,
-        with ``scratch``, ``ee_scratch.safetensors``."""
-        from ..model.registry import build_model
-        from ..query.learned import LearnedSelfModel
-        from ..train.checkpoint import load_tensors_with_metadata, read_run
-
-        run_dir = Path(run_dir)
-        path = run_dir / (SCRATCH_FILE if scratch else HEAD_FILE)
+        with ``scratch``, ``ee_scratch.safetensors`` (``record``: the run's, when already read)."""
+        run = RunFolder(run_dir)
+        run_dir = run.path
+        path = run.ee_file(scratch)
         if not path.exists():
             flag = " --scratch" if scratch else ""
             raise SelfModelError(f"run {run_dir} has no {path.name}; train it with `selfmodel ee-head --run {run_dir}{flag}`")
@@ -247,9 +238,9 @@ class EEPredictor:
             report = json.loads(meta.get("report", "{}"))
         except ValueError:
             raise SelfModelError(f"{path} has a malformed report in its metadata") from None
-        rec = read_run(run_dir)
-        norm = Normalizer.from_dict(rec["normalizer"])
-        kind = report.get("head_kind", head_kind(rec["preset"]))
+        rec = record if record is not None else run.read()
+        norm = rec.normalizer
+        kind = report.get("head_kind", head_kind(rec.preset))
         hidden = int(report.get("config", {}).get("hidden", 64))
         head = EEHeadNet(int(report.get("features", 0)) or 1, hidden, kind)
         head_state = {k[len("head."):]: v for k, v in tensors.items() if k.startswith("head.")}
@@ -259,21 +250,21 @@ class EEPredictor:
             raise SelfModelError(f"{path} does not fit the EE head: {str(e).splitlines()[0]}") from None
         head.eval().requires_grad_(False)
         if not scratch:
-            model = model if model is not None else LearnedSelfModel.load(run_dir)
+            model = model if model is not None else LearnedSelfModel.load(run_dir, record=rec)
 
             def fn(q):
                 f = model.kinematic_features(q.float())
                 return norm.points_to_world(head(f.float()).to(q.dtype))
 
             return cls(fn, "head", report)
-        net = build_model(rec["preset"], norm, rec["model_config"], seed=0)
+        net = build_model(rec.preset, norm, rec.model_config, seed=0)
         net_state = {k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}
         try:
             net.load_state_dict(net_state)
         except RuntimeError as e:
-            raise SelfModelError(f"{path} does not fit the {rec['preset']} network: {str(e).splitlines()[0]}") from None
+            raise SelfModelError(f"{path} does not fit the {rec.preset} network: {str(e).splitlines()[0]}") from None
         net.eval().requires_grad_(False)
-        kin = _kinematic_fn(net)
+        kin = net.kinematic_features
 
         def fn_scratch(q):
             q_net = norm.joints_to_net(q.float())

@@ -15,9 +15,15 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
-from .ee_head import EEPredictor
+from ..query.base import SelfModel
+from ..query.learned import LearnedSelfModel
+from ..query.oracle import DifferentiableOracle
+from ..robots import Robot, load_robot
+from ..run import RunFolder
+from .ee_head import EEPredictor, run_ee_data
+from .geometry import Box, box_surface_points, home_pose
 from .planning import CollisionChecker, avoid
-from .problems import SPHERE_RADIUS_M, Box, box_surface_points, home_pose, make_tasks, paper_obstacle
+from .problems import SPHERE_RADIUS_M, make_tasks, paper_obstacle
 from .scoring import GroundTruth
 from .touch import TouchOptions, touch
 
@@ -36,51 +42,36 @@ PAPER = {
 
 
 class Subject:
-    """A self-model under test with what the tasks need: its EE predictor(s) and a label."""
+    """A self-model under test with what the tasks need: its EE predictor(s), a label, and the
+    true robot the tasks are drawn on and scored against (default: the model's own robot)."""
 
-    def __init__(self, model, label: str, ee: EEPredictor | None, ee_scratch: EEPredictor | None = None,
-                 train_ee_m: np.ndarray | None = None) -> None:
+    def __init__(self, model: SelfModel, label: str, ee: EEPredictor | None, ee_scratch: EEPredictor | None = None,
+                 train_ee_m: np.ndarray | None = None, robot: Robot | None = None) -> None:
         self.model, self.label, self.ee, self.ee_scratch, self.train_ee_m = model, label, ee, ee_scratch, train_ee_m
+        self.robot = robot if robot is not None else load_robot(model.robot_spec)
 
 
 def load_subject(run: str | Path, robot_name: str = "wx200") -> Subject:
     """``run`` = 'oracle' (the exact, differentiable oracle of ``robot_name``) or a run folder
-    (its LearnedSelfModel, its EE head and scratch baseline when trained, its training EE points)."""
-    from ..robots import load_robot
-    from .kinematics import DifferentiableOracle
-
+    (its LearnedSelfModel, its EE head and scratch baseline when trained, its training EE points);
+    the run's record is read once."""
     if str(run) == "oracle":
-        model = DifferentiableOracle(load_robot(robot_name))
-        return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model))
-    from ..query.learned import LearnedSelfModel
-    from .ee_head import HEAD_FILE, SCRATCH_FILE, _run_data
-
-    run = Path(run)
-    if not (run / "run.json").exists():
-        raise SelfModelError(f"no run at {run} (expected {run / 'run.json'}); or pass --run oracle")
-    model = LearnedSelfModel.load(run)
-    ee = EEPredictor.from_run(run, model) if (run / HEAD_FILE).exists() else None
-    scratch = EEPredictor.from_run(run, scratch=True) if (run / SCRATCH_FILE).exists() else None
+        robot = load_robot(robot_name)
+        model = DifferentiableOracle(robot)
+        return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model), robot=robot)
+    folder = RunFolder(run)
+    if not folder.exists():
+        raise SelfModelError(f"no run at {folder.path} (expected {folder.record}); or pass --run oracle")
+    record = folder.read()
+    model = LearnedSelfModel.load(folder.path, record=record)
+    ee = EEPredictor.from_run(folder.path, model, record=record) if folder.ee_head.exists() else None
+    scratch = EEPredictor.from_run(folder.path, scratch=True, record=record) if folder.ee_scratch.exists() else None
     try:
-        _, _, _, ee_sets = _run_data(run, None)
+        _, _, _, ee_sets = run_ee_data(folder.path, None, record)
         train_ee = ee_sets["train"]
     except SelfModelError:
         train_ee = None
-    return Subject(model, f"{model.preset} ({run})", ee, scratch, train_ee)
-
-
-def _robot_of(subject: Subject):
-    from ..robots import load_robot
-
-    m = subject.model
-    if getattr(m, "robot", None) is not None:
-        return m.robot
-    spec = m.record.get("robot")
-    if spec is None:
-        raise SelfModelError("the run does not name its robot")
-    from ..robots import RobotSpec
-
-    return load_robot(RobotSpec.from_dict(spec))
+    return Subject(model, f"{model.preset} ({folder.path})", ee, scratch, train_ee, robot=load_robot(record.robot))
 
 
 def _stats(x) -> dict:
@@ -99,7 +90,7 @@ def _baselines(robot, tasks, gt: GroundTruth, seed: int, score) -> dict:
 
 def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptions = TouchOptions(),
                   progress=None) -> dict:
-    robot = _robot_of(subject)
+    robot = subject.robot
     gt = GroundTruth(robot)
     tasks = make_tasks(robot, n, seed, "any")
 
@@ -128,7 +119,7 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
                  sweep=PAPER_SWEEP, progress=None) -> dict:
     if subject.ee is None:
         raise SelfModelError("touch-ee needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
-    robot = _robot_of(subject)
+    robot = subject.robot
     gt = GroundTruth(robot)
     tasks = make_tasks(robot, n, seed, "ee")
 
@@ -172,7 +163,7 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
               spacing_m: float = 0.02, interior_m: float | None = 0.05, time_limit_s: float = 2.0, obstacle: Box | None = None, progress=None) -> dict:
     if subject.ee is None:
         raise SelfModelError("avoid needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
-    robot = _robot_of(subject)
+    robot = subject.robot
     gt = GroundTruth(robot)
     box = obstacle or paper_obstacle(robot)
     tasks = make_tasks(robot, n, seed, "avoid", obstacle=box)

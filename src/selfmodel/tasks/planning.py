@@ -13,6 +13,10 @@ Two rules:
 * ``"min"``: collision when ``min_i f(O_i, q) <= margin_m``. With points every ``s`` metres
   on the faces a body crossing a face is within ``s / sqrt(2)`` of one of them, so the margin
   must cover that, the travel between checked states along an edge, and the model's error.
+  With ``margin_m="bound"`` the model's own calibrated error bound takes the place of a fixed
+  allowance for its error: collision when ``min_i (f(O_i, q) - bound(O_i, q)) <= bound_floor_m``,
+  where the floor covers only the point spacing and the travel. The body is then kept away
+  from the obstacle by more where it was never observed, and by less where it was.
 
 Every query is batched: a state is one model call with all obstacle points; an edge (motion)
 is one call with every interpolated state (no joint moves more than ``resolution_rad`` between
@@ -34,14 +38,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 
 from ..errors import SelfModelError
 from ..query.base import SelfModel
-from .touch import joint_limits
+from .geometry import home_pose
+from .touch import TouchOptions, TouchResult, touch
 
 RULES = ("min", "sum")
 
@@ -53,7 +58,10 @@ class CollisionChecker:
         model: the self-model.
         obstacle_points_m: (N, 3) points on the obstacle's surface, world metres.
         rule: ``"min"`` or ``"sum"``.
-        margin_m: the min rule's safety margin.
+        margin_m: the min rule's safety margin, metres, or ``"bound"``: the model's error bound
+            at each obstacle point plus ``bound_floor_m`` (needs a model with a bound).
+        bound_floor_m: with ``margin_m="bound"``, the part of the margin that covers the
+            obstacle's point spacing and the travel between checked states.
         tau: the sum rule's threshold (sum of SDF over the points, metres); None calibrates it.
         limits: joint limits (default the model's).
         resolution_rad: largest joint step between the states checked along an edge.
@@ -66,7 +74,7 @@ class CollisionChecker:
         model: SelfModel,
         obstacle_points_m,
         rule: str = "min",
-        margin_m: float = 0.02,
+        margin_m: float | str = 0.02,
         tau: float | None = None,
         limits: tuple[np.ndarray, np.ndarray] | None = None,
         resolution_rad: float = 0.01,
@@ -75,6 +83,7 @@ class CollisionChecker:
         seed: int = 0,
         prefilter: bool = True,
         prefilter_slack_m: float = 0.02,
+        bound_floor_m: float = 0.015,
     ) -> None:
         if rule not in RULES:
             raise SelfModelError(f"unknown collision rule {rule!r}; rules: {', '.join(RULES)}")
@@ -86,7 +95,15 @@ class CollisionChecker:
             raise SelfModelError(f"obstacle points must have shape (N, 3) with N >= 1; got {pts.shape}")
         if not np.all(np.isfinite(pts)):
             raise SelfModelError("obstacle points contain NaN or infinity")
-        if not (math.isfinite(margin_m) and margin_m >= 0):
+        self.use_bound = isinstance(margin_m, str)
+        if self.use_bound:
+            if margin_m != "bound":
+                raise SelfModelError(f"the collision margin must be a number of metres or 'bound'; got {margin_m!r}")
+            if not model.has_bound:
+                raise SelfModelError(f"margin 'bound' needs a self-model with an error bound; {type(model).__name__} "
+                                     "of this run has none (a paper-preset run, or one trained before bounds existed)")
+            margin_m = bound_floor_m
+        if not (isinstance(margin_m, (int, float)) and math.isfinite(margin_m) and margin_m >= 0):
             raise SelfModelError(f"the collision margin must be a finite number >= 0; got {margin_m!r}")
         if not (math.isfinite(resolution_rad) and resolution_rad > 0):
             raise SelfModelError(f"the edge resolution must be positive; got {resolution_rad!r}")
@@ -95,7 +112,7 @@ class CollisionChecker:
         self.margin_m = float(margin_m)
         self.resolution_rad = float(resolution_rad)
         self.max_states_per_call = int(max_states_per_call)
-        lo, hi = limits if limits is not None else joint_limits(model)
+        lo, hi = limits if limits is not None else model.joint_limits_rad
         self.lower, self.upper = np.asarray(lo, float), np.asarray(hi, float)
         self.dof = model.dof
         dtype = torch.float64 if model.compute_dtype == torch.float64 else torch.float32
@@ -147,7 +164,11 @@ class CollisionChecker:
         with torch.no_grad():
             for s in range(0, len(q), self.max_states_per_call):
                 qq = torch.as_tensor(q[s : s + self.max_states_per_call], dtype=self._dtype, device=self.model.device)
-                d = self.model.sdf(points, qq)
+                if self.use_bound:
+                    d, b = self.model.sdf(points, qq, return_bound=True)
+                    d = d - b
+                else:
+                    d = self.model.sdf(points, qq)
                 if not bool(torch.isfinite(d).all()):
                     raise SelfModelError("the self-model returned NaN or infinity for the obstacle (corrupted model?)")
                 out.append(d.double().cpu().numpy())
@@ -237,7 +258,8 @@ class CollisionChecker:
         return bool(self.motions_valid(list(zip(path[:-1], path[1:]))).all())
 
     def describe(self) -> dict:
-        return {"rule": self.rule, "margin_m": self.margin_m, "tau": self.tau, "points": int(len(self.points)),
+        return {"rule": self.rule, "margin_m": "bound" if self.use_bound else self.margin_m,
+                "bound_floor_m": self.margin_m if self.use_bound else None, "tau": self.tau, "points": int(len(self.points)),
                 "resolution_rad": self.resolution_rad}
 
     # ----- OMPL -----------------------------------------------------------------------------
@@ -424,8 +446,8 @@ class AvoidResult:
     """'proposed' (a trajectory), 'unreachable' (no collision-free goal the model believes
     touches the sphere), 'timeout' (a goal but no path in time) or 'invalid_goal'."""
     path_rad: np.ndarray | None
-    goal: object
-    """The :class:`~selfmodel.tasks.touch.TouchResult` of the goal search."""
+    goal: TouchResult
+    """The result of the goal search."""
     plan: PlanResult | None
     seconds: float
     """Goal search + planning."""
@@ -446,7 +468,7 @@ def avoid(
     q_start=None,
     lambda_ee: float = 0.8,
     lambda_sdf: float = 0.2,
-    touch_options=None,
+    touch_options: TouchOptions | None = None,
     planner: str = "rrtconnect",
     time_limit_s: float = 2.0,
     simplify: bool = True,
@@ -466,11 +488,6 @@ def avoid(
     takes all of them as goals, and the path ends at whichever it reaches first. The goal
     search stops early (see :class:`~selfmodel.tasks.touch.TouchOptions`) only once
     ``min_goals`` collision-free starts are within ``goal_tolerance_m``."""
-    from dataclasses import replace
-
-    from .problems import home_pose
-    from .touch import TouchOptions, touch
-
     t0 = time.perf_counter()
     qs = home_pose(checker.lower, checker.upper) if q_start is None else checker._check(q_start)[0]
     if not checker.valid(qs)[0]:

@@ -1,4 +1,5 @@
-"""Seeded task generation for the three planning tasks, and the sample points on targets.
+"""Seeded task generation for the three planning tasks (the shapes and points they use are in
+:mod:`selfmodel.tasks.geometry`).
 
 A task is a 4 cm sphere (radius 2 cm). It is drawn from the robot's reachable space by
 construction: a valid configuration ``q_src`` is drawn uniformly within the joint limits
@@ -26,31 +27,14 @@ import numpy as np
 
 from ..errors import SelfModelError
 from ..robots.robot import Robot
+from .geometry import Box, box_surface_points, check_center, check_radius, home_pose, sphere_surface_points
+from .scoring import GroundTruth
 
 #: Radius of the target spheres, metres (the paper's 4 cm diameter).
 SPHERE_RADIUS_M = 0.02
 
 #: Height of the WidowX 200's scene bounds (the reference for scaling the obstacle), metres.
 WX200_HEIGHT_M = 0.84
-
-
-@dataclass(frozen=True)
-class Box:
-    """An axis-aligned box obstacle, world metres."""
-
-    center_m: tuple[float, float, float]
-    size_m: tuple[float, float, float]
-
-    @property
-    def lower(self) -> np.ndarray:
-        return np.asarray(self.center_m) - np.asarray(self.size_m) / 2
-
-    @property
-    def upper(self) -> np.ndarray:
-        return np.asarray(self.center_m) + np.asarray(self.size_m) / 2
-
-    def to_dict(self) -> dict:
-        return {"center_m": list(self.center_m), "size_m": list(self.size_m)}
 
 
 @dataclass(frozen=True)
@@ -70,84 +54,12 @@ class SphereTask:
         return d
 
 
-def home_pose(q_lower_rad, q_upper_rad) -> np.ndarray:
-    """All joints 0, clipped to the limits."""
-    lo, hi = np.asarray(q_lower_rad, float), np.asarray(q_upper_rad, float)
-    return np.clip(np.zeros_like(lo), lo, hi)
-
-
 def paper_obstacle(robot: Robot) -> Box:
     """The paper's obstacle (see the module docstring), scaled for robots other than wx200."""
     lo, hi = robot.scene_bounds()
     s = 1.0 if robot.name == "wx200" else float(hi[2] - lo[2]) / WX200_HEIGHT_M
     edge, bottom = 0.20 * s, 0.40 * s
     return Box(center_m=(0.0, 0.0, bottom + edge / 2), size_m=(edge, edge, edge))
-
-
-def check_center(center_m, what: str = "sphere centre") -> np.ndarray:
-    """A finite (3,) point, or a one-line SelfModelError."""
-    try:
-        c = np.asarray(center_m, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise SelfModelError(f"the {what} must be three numbers (metres)") from None
-    if c.shape != (3,):
-        raise SelfModelError(f"the {what} must be three numbers (metres); got {c.size}")
-    if not np.all(np.isfinite(c)):
-        raise SelfModelError(f"the {what} contains NaN or infinity")
-    return c
-
-
-def check_radius(radius_m) -> float:
-    try:
-        r = float(radius_m)
-    except (TypeError, ValueError):
-        raise SelfModelError(f"the sphere radius must be a number of metres; got {radius_m!r}") from None
-    if not (np.isfinite(r) and r > 0):
-        raise SelfModelError(f"the sphere radius must be a positive finite number of metres; got {radius_m!r}")
-    return r
-
-
-def sphere_surface_points(center_m, radius_m: float, n: int) -> np.ndarray:
-    """``n`` points spread evenly on a sphere's surface (Fibonacci lattice), (n, 3) metres."""
-    c = check_center(center_m)
-    r = check_radius(radius_m)
-    if n < 1:
-        raise SelfModelError(f"the number of points on the sphere must be >= 1; got {n}")
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    phi = np.pi * (1.0 + 5.0**0.5) * i
-    rho = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
-    return c + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1)
-
-
-def box_surface_points(box: Box, spacing_m: float = 0.02, interior_m: float | None = None) -> np.ndarray:
-    """Points on the six faces of a box on a grid of about ``spacing_m`` (edges and corners
-    included, each once), (N, 3) metres; with ``interior_m``, also the points strictly inside
-    the box of a grid of about that spacing (they catch a body part wholly inside the box,
-    which no face point sees)."""
-    if not spacing_m > 0:
-        raise SelfModelError(f"the obstacle point spacing must be positive; got {spacing_m!r}")
-    lo, hi = box.lower, box.upper
-    inner = np.zeros((0, 3))
-    if interior_m is not None:
-        if not interior_m > 0:
-            raise SelfModelError(f"the interior point spacing must be positive; got {interior_m!r}")
-        g = [np.linspace(lo[k], hi[k], max(2, int(np.ceil((hi[k] - lo[k]) / interior_m)) + 1))[1:-1] for k in range(3)]
-        inner = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
-    axes = [np.linspace(lo[k], hi[k], max(2, int(np.ceil((hi[k] - lo[k]) / spacing_m)) + 1)) for k in range(3)]
-    pts = []
-    for k in range(3):
-        a, b = [axes[m] for m in range(3) if m != k]
-        A, Bm = np.meshgrid(a, b, indexing="ij")
-        for v in (lo[k], hi[k]):
-            P = np.empty(A.shape + (3,))
-            others = [m for m in range(3) if m != k]
-            P[..., k] = v
-            P[..., others[0]] = A
-            P[..., others[1]] = Bm
-            pts.append(P.reshape(-1, 3))
-    P = np.concatenate(pts)
-    return np.concatenate([np.unique(np.round(P, 9), axis=0), inner])
 
 
 def _sphere_inside(center: np.ndarray, r: float, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -173,8 +85,6 @@ def make_tasks(
     """``n`` seeded sphere tasks for ``kind`` 'any' (touch with any part), 'ee' (touch with the
     end effector) or 'avoid' (touch with the end effector, ``obstacle`` in the way: default the
     paper's). The same (robot, n, seed, kind) always gives the same tasks."""
-    from .scoring import GroundTruth
-
     if kind not in ("any", "ee", "avoid"):
         raise SelfModelError(f"unknown task kind {kind!r}; kinds: any, ee, avoid")
     if n < 1:
@@ -223,3 +133,7 @@ def make_tasks(
         tasks.append(SphereTask(index=len(tasks), center_m=tuple(map(float, c)), radius_m=r,
                                 q_src_rad=tuple(map(float, q))))
     return tasks
+
+
+__all__ = ["SPHERE_RADIUS_M", "WX200_HEIGHT_M", "Box", "SphereTask", "box_surface_points", "check_center", "check_radius",
+           "home_pose", "make_tasks", "paper_obstacle", "sphere_surface_points"]

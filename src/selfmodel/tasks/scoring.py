@@ -21,8 +21,9 @@ import numpy as np
 
 from .._quiet import import_pybullet
 from ..errors import SelfModelError
+from ..query.oracle import OracleSelfModel
 from ..robots.robot import Robot
-from .problems import Box, check_center, check_radius
+from .geometry import Box, check_center, check_radius
 
 
 class GroundTruth:
@@ -33,8 +34,6 @@ class GroundTruth:
     """
 
     def __init__(self, robot: Robot) -> None:
-        from ..query.oracle import OracleSelfModel
-
         self.robot = robot
         self.oracle = OracleSelfModel(robot)
         self._pb, _ = import_pybullet()

@@ -44,7 +44,7 @@ import torch
 
 from ..errors import SelfModelError
 from ..query.base import SelfModel
-from .problems import check_center, check_radius, home_pose, sphere_surface_points
+from .geometry import check_center, check_radius, home_pose, sphere_surface_points
 
 
 @dataclass(frozen=True)
@@ -120,18 +120,6 @@ class TouchResult:
         return d
 
 
-def joint_limits(model: SelfModel) -> tuple[np.ndarray, np.ndarray]:
-    """Joint limits (lower, upper) radians known to a self-model: the oracle's robot, or a
-    learned model's normalizer."""
-    robot = getattr(model, "robot", None)
-    if robot is not None:
-        return np.asarray(robot.q_lower_rad, float), np.asarray(robot.q_upper_rad, float)
-    norm = getattr(model, "normalizer", None)
-    if norm is not None:
-        return np.asarray(norm.q_lower_rad, float), np.asarray(norm.q_upper_rad, float)
-    raise SelfModelError(f"{type(model).__name__} does not say its joint limits; pass limits=(lower, upper)")
-
-
 def initial_joints(lower: np.ndarray, upper: np.ndarray, n: int, seed: int) -> np.ndarray:
     """The home pose and ``n - 1`` seeded uniform draws within the limits, (n, dof)."""
     rng = np.random.default_rng(seed)
@@ -161,13 +149,13 @@ def touch(
 
     Args:
         model: the self-model (its SDF must be differentiable w.r.t. the joints: a learned
-            model, or :class:`~selfmodel.tasks.kinematics.DifferentiableOracle`).
+            model, or :class:`~selfmodel.query.oracle.DifferentiableOracle`).
         center_m, radius_m: the sphere, world metres.
         ee: end-effector predictor, torch (B, dof) radians -> (B, 3) world metres; needed
             when ``lambda_ee > 0``.
         lambda_ee, lambda_sdf: weights of the EE term and the body term.
         options: the descent's settings.
-        limits: joint limits (default :func:`joint_limits` of the model).
+        limits: joint limits (default the model's :attr:`~selfmodel.query.SelfModel.joint_limits_rad`).
         feasible: optional test (n, dof) numpy -> (n,) bool; the answer is the best start it accepts.
     """
     c = check_center(center_m)
@@ -179,7 +167,7 @@ def touch(
         raise SelfModelError("lambda_ee and lambda_sdf cannot both be 0")
     if lambda_ee > 0 and ee is None:
         raise SelfModelError("touching with the end effector needs an end-effector predictor (ee=...)")
-    lo, hi = limits if limits is not None else joint_limits(model)
+    lo, hi = limits if limits is not None else model.joint_limits_rad
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     if lo.shape != (model.dof,) or hi.shape != (model.dof,):
         raise SelfModelError(f"joint limits must have {model.dof} values each")

@@ -1,21 +1,14 @@
-"""Run folders: self-describing, atomic, pickle-free.
+"""Saving and loading a run's tensors: safetensors, atomic, pickle-free.
 
-    RUN/
-      run.json               preset, model and training configs, normalizer, robot, dataset
-                             path and fingerprint, split, status (step, seconds, done)
-      weights.safetensors    model weights (the latest checkpoint)
-      checkpoint.safetensors model weights, optimizer moments, and in its metadata the step,
-                             the seconds spent and the optimizer's settings: one file, so a
-                             kill at any moment leaves a consistent resume point
-      metrics.jsonl          one JSON object per logged step / validation
-
-Every file is replaced atomically; loading reads tensors with safetensors and JSON, never
-pickle, so opening a run folder cannot execute code.
+The run folder's files are named in :mod:`selfmodel.run` (``run.json``, ``weights.safetensors``,
+``checkpoint.safetensors``: weights, optimizer moments, and in its metadata the step, the seconds
+spent and the optimizer's settings, one file, so a kill at any moment leaves a consistent resume
+point; ``metrics.jsonl``). Every file is replaced atomically; loading reads tensors with
+safetensors and JSON, never pickle, so opening a run folder cannot execute code.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from pathlib import Path
@@ -23,12 +16,10 @@ from typing import Any
 
 import torch
 
-from ..data.format import atomic_write_json, read_json_record
 from ..errors import SelfModelError
+from ..run import RUN_FORMAT, RUN_VERSION, RunFolder
 
-RUN_FORMAT = "selfmodel-run"
-RUN_VERSION = 1
-CHECKPOINT = "checkpoint.safetensors"
+CHECKPOINT = RunFolder.CHECKPOINT
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
@@ -97,13 +88,17 @@ def restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tenso
 
 
 def read_run(run_dir: Path) -> dict:
-    return read_json_record(run_dir, "run.json", RUN_FORMAT, "run", ("preset", "model_config", "normalizer", "robot", "split", "status"))
+    """``RUN/run.json`` as a dict (format and required fields checked); typed: :meth:`RunFolder.read`."""
+    return RunFolder(run_dir).read_dict()
 
 
 def write_run(run_dir: Path, record: dict) -> None:
-    atomic_write_json(Path(run_dir) / "run.json", record)
+    RunFolder(run_dir).write(record)
 
 
 def append_metrics(run_dir: Path, row: dict) -> None:
-    with open(Path(run_dir) / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(row) + "\n")
+    RunFolder(run_dir).append_metrics(row)
+
+
+__all__ = ["CHECKPOINT", "RUN_FORMAT", "RUN_VERSION", "append_metrics", "load_tensors", "load_tensors_with_metadata",
+           "optimizer_tensors", "read_run", "restore_optimizer", "save_tensors", "write_run"]

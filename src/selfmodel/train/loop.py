@@ -28,6 +28,7 @@ import torch
 from ..data import Dataset
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
+from ..run import RunFolder
 from .checkpoint import (
     RUN_FORMAT,
     RUN_VERSION,
@@ -42,7 +43,9 @@ from .checkpoint import (
 )
 from .chain_init import ChainInitConfig
 from .distributed import Distributed
-from .samples import SampleConfig, pose_samples
+from .calibration import CameraCalibration
+from .evidence import EvidenceConfig, build_evidence, calibrate
+from .samples import KIND_BOUND, SampleConfig, pose_samples
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,14 @@ class TrainConfig:
     training poses, a seeded subset of the split; 0: all of them."""
     chain_init: ChainInitConfig = field(default_factory=ChainInitConfig)
     """fast ('chain' kinematics): how the kinematic chain is estimated before training."""
+    calibrate_cameras: bool = True
+    """fast: learn each camera's extrinsic error jointly with the body (when the dataset knows
+    which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
+    camera_lr_scale: float = 0.05
+    """fast: learning-rate multiplier of the camera corrections."""
+    evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
+    """fast: where the body was seen, and the calibrated error bound made from it after
+    training (see :mod:`selfmodel.train.evidence`)."""
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -118,8 +129,22 @@ def _device(name: str) -> torch.device:
         raise SelfModelError(f"unknown device {name!r}: {e}") from None
 
 
+def rig_cameras(ds: Dataset) -> tuple:
+    """The nominal cameras of the dataset's rig (empty when the dataset names none)."""
+    from ..collect.rig import RigConfig
+
+    rig = ds.manifest.get("rig")
+    if not isinstance(rig, dict) or not rig.get("cameras"):
+        return ()
+    try:
+        return tuple(RigConfig.from_dict(rig).cameras)
+    except (SelfModelError, TypeError, KeyError, ValueError):
+        return ()
+
+
 class _FastData:
-    """Training points and targets of every train pose, in network units, computed once."""
+    """Training points, targets, their kinds and cameras of every train pose, in network
+    units, computed once."""
 
     def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer, cfg: SampleConfig, seed: int, progress: bool):
         from tqdm import tqdm
@@ -127,7 +152,11 @@ class _FastData:
         S = cfg.surface + cfg.near + cfg.uniform
         self.x = np.empty((len(idx), S, 3), np.float32)
         self.t = np.empty((len(idx), S), np.float32)
+        self.kind = np.empty((len(idx), S), np.int8)
+        self.cam = np.empty((len(idx), S), np.int8)
         self.q = norm.joints_to_net(ds.joints_rad[idx]).astype(np.float32)
+        cameras = rig_cameras(ds)
+        has_ids = bool(cameras) and ds.has_camera_ids
         lo, hi = ds.bounds_m
         chunk = 64
         bar = tqdm(total=len(idx), desc="targets", unit="pose", disable=not progress, file=sys.stderr, mininterval=0.5)
@@ -135,11 +164,14 @@ class _FastData:
             sel = idx[s : s + chunk]
             P = ds.gather("points_m", sel)
             N = ds.gather("normals", sel)
+            C = ds.gather("camera", sel) if has_ids else None
             for k, i in enumerate(sel):
                 rng = np.random.default_rng(np.random.SeedSequence([seed, 7, int(i)]))
-                x, t = pose_samples(P[k], N[k], lo, hi, cfg, rng)
+                x, t, kind, cam = pose_samples(P[k], N[k], lo, hi, cfg, rng, cameras, None if C is None else C[k])
                 self.x[s + k] = norm.points_to_net(x)
                 self.t[s + k] = norm.distance_to_net(t)
+                self.kind[s + k] = kind
+                self.cam[s + k] = cam
             bar.update(len(sel))
         bar.close()
 
@@ -147,7 +179,26 @@ class _FastData:
         p = rng.integers(0, len(self.x), B)
         j = rng.integers(0, self.x.shape[1], (B, M))
         return (torch.from_numpy(self.x[p[:, None], j]), torch.from_numpy(self.t[p[:, None], j]),
-                torch.from_numpy(self.q[p]))
+                torch.from_numpy(self.q[p]), torch.from_numpy(self.kind[p[:, None], j]),
+                torch.from_numpy(self.cam[p[:, None], j]))
+
+
+class _Fit(torch.nn.Module):
+    """What the optimizer steps: the body model, and the camera corrections when learned."""
+
+    def __init__(self, net: torch.nn.Module, calib: CameraCalibration | None):
+        super().__init__()
+        self.net, self.calib = net, calib
+
+    @property
+    def cfg(self):
+        """The body model's config (the paper loss reads its weights there)."""
+        return self.net.cfg
+
+    def forward(self, x: torch.Tensor, q: torch.Tensor, cam: torch.Tensor | None = None) -> torch.Tensor:
+        if self.calib is not None and cam is not None:
+            x = self.calib(x, cam)
+        return self.net(x, q)
 
 
 class _PaperData:
@@ -191,10 +242,41 @@ def train(
     out = Path(out)
     dev = _device(cfg.device)
     dist = Distributed.from_env(dev)
+    before = _entries(out)
     try:
         return _train(ds, out, dev, dist, cfg, resume, overwrite, progress and dist.lead, init_from)
+    except BaseException:
+        if dist.lead and not resume and not (out / CHECKPOINT).exists():
+            _remove_created(out, before)  # a failure before the first checkpoint must not block a retry
+        raise
     finally:
         dist.close()
+
+
+def _entries(out: Path) -> tuple[Path, set[str] | None]:
+    """What exists before a call: the highest missing folder on the way to ``out`` (``out``
+    itself when only it is missing; None when ``out`` exists) and the names in ``out``."""
+    if out.exists():
+        return out, {p.name for p in out.iterdir()} if out.is_dir() else set()
+    top = out
+    while not top.parent.exists() and top.parent != top:
+        top = top.parent
+    return top, None
+
+
+def _remove_created(out: Path, before: tuple[Path, set[str] | None]) -> None:
+    """Remove what this call created: the folders it made, or the entries new in ``out``."""
+    top, names = before
+    if names is None:
+        shutil.rmtree(top, ignore_errors=True)
+        return
+    for p in out.iterdir() if out.is_dir() else ():
+        if p.name in names:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
 
 
 def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool,
@@ -227,7 +309,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         if init_rec["preset"] != cfg.preset or init_rec["normalizer"] != record["normalizer"]:
             raise SelfModelError(f"cannot start from {init_from}: another preset, or other scene bounds or joint limits than {ds.path}")
         record["model_config"], record["init_from"] = init_rec["model_config"], str(Path(init_from).resolve())
-    if out.exists() and (out / "run.json").exists():
+    replace_old = False
+    if out.exists() and RunFolder(out).exists():
         if resume:
             old = read_run(out)
             for k in ("preset", "model_config", "normalizer", "dataset", "split"):
@@ -238,15 +321,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 record["chain_init"] = old["chain_init"]
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
-        elif dist.lead:
-            # the run and everything derived from its old weights (EE heads, evaluations, task
-            # results, figures): --overwrite replaces the run as a whole
-            for f in ("run.json", "weights.safetensors", CHECKPOINT, "metrics.jsonl", "eval.json", "eval.md",
-                      "ee_head.safetensors", "ee_head.json", "ee_scratch.safetensors", "report.html"):
-                (out / f).unlink(missing_ok=True)
-            for d in ("snapshots", "tasks", "figures"):
-                if (out / d).is_dir():
-                    shutil.rmtree(out / d)
+        else:
+            replace_old = True  # removed once the new run is ready to be written (below)
     elif out.exists() and any(out.iterdir()):
         raise SelfModelError(f"output folder exists and is not a selfmodel run: {out}")
     elif resume:
@@ -268,12 +344,22 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in calib_ids], "lr_scale": 1.0}]
     if calib:
         groups.append({"params": calib, "lr_scale": cfg.calibration_lr_scale})
+    calib_cams = None
+    if cfg.preset == "fast" and cfg.calibrate_cameras and ds.has_camera_ids:
+        cams = rig_cameras(ds)
+        if len(cams) > 1:
+            centres = norm.points_to_net(np.array([c.T_world_camera()[:3, 3] for c in cams]))
+            calib_cams = CameraCalibration(centres).to(dev)
+            groups.append({"params": list(calib_cams.parameters()), "lr_scale": cfg.camera_lr_scale})
+    fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
     if resume and (out / CHECKPOINT).exists():
         tensors, meta = load_tensors_with_metadata(out / CHECKPOINT)
         try:
             model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+            if calib_cams is not None:
+                calib_cams.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("calib.")})
             restore_optimizer(opt, {k[6:]: v for k, v in tensors.items() if k.startswith("optim.")},
                               json.loads(meta["optimizer"]))
             step, spent = int(meta["step"]), float(meta["seconds"])
@@ -283,7 +369,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         from .checkpoint import load_tensors
 
         try:
-            model.load_state_dict(load_tensors(Path(init_from) / "weights.safetensors"))
+            model.load_state_dict(load_tensors(RunFolder(init_from).weights))
         except RuntimeError as e:
             raise SelfModelError(f"weights in {init_from} do not fit the {cfg.preset} model: {str(e).splitlines()[0]}") from None
     elif cfg.preset == "fast" and record["model_config"].get("kinematics") == "chain":
@@ -299,9 +385,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             torch.as_tensor(norm.points_to_net(ds[first].points_m), dtype=torch.float32, device=dev),
             torch.as_tensor(norm.joints_to_net(ds[first].joints_rad), dtype=torch.float32, device=dev),
         )
-    if dist.lead:
-        write_run(out, record)
-    stepper = dist.wrap(model)
+    stepper = dist.wrap(fit)
 
     train_idx = np.asarray(split["train"])
     val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
@@ -318,6 +402,19 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)
     prep_s = time.perf_counter() - t_prep + float(record.get("chain_init", {}).get("seconds", 0.0))
+    if dist.lead:
+        if replace_old:
+            # the run and everything derived from its old weights (EE heads, evaluations, task
+            # results, figures): --overwrite replaces the run as a whole, but only now that the
+            # new one has its start (a failure in the preparation leaves the old run as it was)
+            files, folders = RunFolder(out).owned()
+            for f in files:
+                f.unlink(missing_ok=True)
+            for d in folders:
+                if d.is_dir():
+                    shutil.rmtree(d)
+        write_run(out, record)
+    dist.barrier()
 
     budget_s = cfg.minutes * 60.0
     total_steps = cfg.steps
@@ -335,8 +432,11 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         ot, info = optimizer_tensors(opt)
         state = model.state_dict()
         tensors = {**{f"model.{k}": v for k, v in state.items()}, **{f"optim.{k}": v for k, v in ot.items()}}
+        if calib_cams is not None:
+            tensors.update({f"calib.{k}": v for k, v in calib_cams.state_dict().items()})
+            record["camera_calibration"] = calib_cams.to_record(norm.distance_to_world(1.0))
         save_tensors(out / CHECKPOINT, tensors, {"step": str(step), "seconds": repr(spent), "optimizer": json.dumps(info)})
-        save_tensors(out / "weights.safetensors", state)
+        save_tensors(RunFolder(out).weights, state)
         record["status"] = {"step": step, "seconds": spent, "done": False, "prep_seconds": prep_s}
         write_run(out, record)
 
@@ -370,8 +470,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v})
                 last_val = now
             if cfg.snapshot_every_s and spent >= next_snapshot:
-                (out / "snapshots").mkdir(exist_ok=True)
-                save_tensors(out / "snapshots" / f"weights-{int(round(spent)):05d}s.safetensors", model.state_dict())
+                RunFolder(out).snapshots.mkdir(exist_ok=True)
+                save_tensors(RunFolder(out).snapshot(spent), model.state_dict())
                 next_snapshot += cfg.snapshot_every_s
             if now - last_ckpt >= cfg.checkpoint_every_s:
                 save()
@@ -383,37 +483,73 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         v = validate(model, data_va, cfg, norm, dev)
         append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
         save()
+        if cfg.preset == "fast" and cfg.evidence.enabled and hasattr(model, "part_sdf"):
+            t_ev = time.perf_counter()
+            record["bound"] = _make_evidence(model, calib_cams, data_tr, ds, split, norm, cfg, out)
+            record["bound"]["seconds"] = round(time.perf_counter() - t_ev, 2)
         record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s, "processes": dist.world}
         write_run(out, record)
     dist.barrier()
     return out
 
 
-def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer):
+@torch.no_grad()
+def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict, norm: Normalizer, cfg: TrainConfig,
+                   out: Path) -> dict:
+    """Evidence grids from the training poses' cloud points (corrected for the cameras), the
+    bound calibrated on validation poses; written to the run folder (``RunFolder.evidence``)."""
+    ec = cfg.evidence
+    model.eval()
+    S = cfg.samples.surface
+    pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 41])).permutation(len(data_tr.x))[: ec.poses]
+    x = torch.from_numpy(data_tr.x[pick, :S])
+    if calib is not None:
+        x = calib(x, torch.from_numpy(data_tr.cam[pick, :S]))
+    grids, lows = build_evidence(model, x.numpy(), data_tr.q[pick], ec)
+    val = np.asarray(split["val"][: ec.calibration_poses] or split["train"][: ec.calibration_poses])
+    dv = _FastData(ds, val, norm, cfg.samples, cfg.seed + 3, False)
+    xv = torch.from_numpy(dv.x)
+    if calib is not None:
+        xv = calib(xv, torch.from_numpy(dv.cam))
+    usable = (dv.kind != KIND_BOUND) & (np.abs(dv.t) < ec.band)
+    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable)
+    save_tensors(RunFolder(out).evidence, ev.state())
+    return {**info, "poses": int(len(pick)), "calibration_poses": int(len(val)), "units": "network"}
+
+
+def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer, kind=None, cam=None):
     tau = norm.distance_to_net(cfg.truncation_m)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and x.device.type == "cpu"):
-        pred = model(x, q).float()
+        pred = model(x, q, cam).float()
     far = t.abs() >= tau
-    # near the surface: L1 to the target; far away: only "at least tau, on the right side"
+    # near the surface: L1 to the target; far away: only "at least tau, on the right side";
+    # where no camera saw: only "the surface is no farther than the nearest observed point"
     near_loss = (pred - t).abs()
     far_loss = torch.relu(tau - pred * torch.sign(t))
-    return torch.where(far, far_loss, near_loss).mean()
+    loss = torch.where(far, far_loss, near_loss)
+    if kind is not None:
+        loss = torch.where(kind == KIND_BOUND, torch.relu(pred.abs() - t.abs()), loss)
+    return loss.mean()
 
 
 def _step(model, opt, data, rng, cfg: TrainConfig, norm: Normalizer, dev) -> float:
     model.train()
     if cfg.preset == "fast":
-        x, t, q = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
-        loss = _fast_loss(model, x, t, q, cfg, norm)
+        x, t, q, kind, cam = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
+        loss = _fast_loss(model, x, t, q, cfg, norm, kind, cam)
     else:
         from ..model.paper import paper_sdf_loss
 
         x_on, n_on, x_off, q = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
         loss, _ = paper_sdf_loss(model, x_on, n_on, q, x_off)
+    value = float(loss.detach())
+    if not math.isfinite(value):  # before the update: the weights in memory and on disk stay the last good ones
+        raise SelfModelError(f"training stopped: the loss became {value}; the weights of the last checkpoint, if any, "
+                             "are kept (try a lower learning rate, or check the data with `selfmodel info --verify`)")
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    return float(loss.detach())
+    return value
 
 
 def validate(model, data, cfg: TrainConfig, norm: Normalizer, dev) -> dict:
@@ -424,10 +560,10 @@ def validate(model, data, cfg: TrainConfig, norm: Normalizer, dev) -> dict:
     out = {}
     with torch.no_grad():
         if cfg.preset == "fast":
-            x, t, q = (a.to(dev) for a in data.batch(rng, len(data.x), 4096))
+            x, t, q, kind, _ = (a.to(dev) for a in data.batch(rng, len(data.x), 4096))
             pred = model(x, q)
             surf = t == 0
-            near = (t.abs() < norm.distance_to_net(0.01)) & ~surf
+            near = (t.abs() < norm.distance_to_net(0.01)) & ~surf & (kind != KIND_BOUND)
             out["val_surface_abs_m"] = float(norm.distance_to_world(pred[surf].abs().mean()))
             out["val_near_err_m"] = float(norm.distance_to_world((pred - t)[near].abs().mean()))
         else:

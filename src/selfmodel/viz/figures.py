@@ -41,7 +41,9 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from .._io import atomic_write_bytes
 from ..errors import SelfModelError
+from ..run import RunFolder
 
 FIGURE_NAMES = ("chamfer", "learning_curves", "tasks", "ee_generalization", "damage")
 
@@ -78,8 +80,6 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    from ..data.format import atomic_write_bytes
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -139,7 +139,7 @@ def find_json(run_dir: Path, folders: Iterable[str], patterns: Iterable[str]) ->
         found.extend(sorted(run_dir.glob(p)))
     out, seen = [], set()
     for p in found:
-        if p.is_file() and p.name not in ("run.json", "eval.json", "dataset.json", "split.json") and p not in seen:
+        if p.is_file() and p.name not in (RunFolder.RECORD, RunFolder.EVAL_JSON, "dataset.json", "split.json") and p not in seen:
             seen.add(p)
             out.append(p)
     return out
@@ -157,9 +157,9 @@ def damage_files(run_dir: Path) -> list[Path]:
     adapted into its subfolders (the demo's)."""
     run_dir = Path(run_dir)
     files = find_json(run_dir, DAMAGE_FOLDERS, DAMAGE_PATTERNS)
-    sib = run_dir.parent / f"{run_dir.name}-damage"
+    sib = RunFolder(run_dir).damage
     if sib.is_dir():
-        files += [p for p in sorted(sib.glob("*.json")) + sorted(sib.glob("*/adapt.json")) if p not in files]
+        files += [p for p in sorted(sib.glob("*.json")) + sorted(sib.glob(f"*/{RunFolder.ADAPT}")) if p not in files]
     return files
 
 
@@ -170,7 +170,7 @@ def chamfer_figure(run_dir, out_dir=None) -> list[Path]:
     """Bars of Chamfer-L1 (mm) of the model vs nearest neighbour vs random, to the true mesh
     and to the observed cloud, from ``RUN/eval.json``."""
     run_dir = _check_run(run_dir)
-    p = run_dir / "eval.json"
+    p = RunFolder(run_dir).eval_json
     if not p.exists():
         raise MissingInput(f"no {p} (run `selfmodel eval --run {run_dir}` first)")
     ev = _read_json(p)
@@ -207,7 +207,7 @@ def chamfer_figure(run_dir, out_dir=None) -> list[Path]:
     ax.set_title(f"Belief vs baselines on {n} {ev.get('split', 'test')} poses ({ev.get('preset', '?')})")
     ax.legend(frameon=False)
     ax.spines[["top", "right"]].set_visible(False)
-    return [_save(fig, Path(out_dir or run_dir / "figures") / "chamfer.png")]
+    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "chamfer.png")]
 
 
 # ----------------------------------------------------------------------------------------
@@ -215,7 +215,7 @@ def chamfer_figure(run_dir, out_dir=None) -> list[Path]:
 # ----------------------------------------------------------------------------------------
 def read_metrics(run_dir) -> list[dict]:
     run_dir = _check_run(run_dir)
-    p = run_dir / "metrics.jsonl"
+    p = RunFolder(run_dir).metrics
     if not p.exists():
         raise MissingInput(f"no {p} (a run folder written by `selfmodel train` has one)")
     rows = []
@@ -264,7 +264,7 @@ def learning_curves_figure(run_dir, out_dir=None) -> list[Path]:
     for a in axes:
         a.spines[["top", "right"]].set_visible(False)
     fig.suptitle(f"Learning curves of {run_dir.name}")
-    return [_save(fig, Path(out_dir or run_dir / "figures") / "learning_curves.png")]
+    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "learning_curves.png")]
 
 
 # ----------------------------------------------------------------------------------------
@@ -340,7 +340,7 @@ def tasks_figure(run_dir, out_dir=None) -> list[Path]:
         ax.set_title(f"task: {task}")
         ax.legend(frameon=False)
         ax.spines[["top", "right"]].set_visible(False)
-        paths.append(_save(fig, Path(out_dir or run_dir / "figures") / f"task_{_slug(task)}.png"))
+        paths.append(_save(fig, Path(out_dir or RunFolder(run_dir).figures) / f"task_{_slug(task)}.png"))
     if not paths:
         raise MissingInput(f"the task files in {run_dir} ({', '.join(p.name for p in files)}) hold no mean/std "
                            "or error lists to draw")
@@ -418,7 +418,7 @@ def ee_generalization_figure(run_dir, out_dir=None) -> list[Path]:
     ax.set_title("Generalization of the end-effector answer")
     ax.legend(frameon=False, fontsize=7)
     ax.spines[["top", "right"]].set_visible(False)
-    return [_save(fig, Path(out_dir or run_dir / "figures") / "ee_generalization.png")]
+    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "ee_generalization.png")]
 
 
 # ----------------------------------------------------------------------------------------
@@ -484,7 +484,7 @@ def damage_figure(run_dir, out_dir=None) -> list[Path]:
         angles += [(f"{f.stem}: {a}" if len(files) > 1 else a, *rest) for a, *rest in d["angles"]]
         rec += [(f"{f.stem}: {a}" if len(files) > 1 else a, b, c) for a, b, c in d["recovery"]]
     plt = _plt()
-    out = Path(out_dir or run_dir / "figures")
+    out = Path(out_dir or RunFolder(run_dir).figures)
     paths = []
     if gap:
         gap = gap[:12]

@@ -30,8 +30,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .._io import atomic_write_bytes
 from .._quiet import import_pybullet, quiet_stdout
 from ..errors import SelfModelError
+from ..query.base import SelfModel
+from ..query.meshing import model_mesh
 
 BELIEF_RGBA = (0.93, 0.55, 0.20, 1.0)
 TRUE_RGBA = (0.45, 0.58, 0.75, 1.0)
@@ -297,8 +300,6 @@ def png_bytes(img: np.ndarray) -> bytes:
 
 def save_png(path: str | Path, img: np.ndarray) -> Path:
     """Write ``img`` as a PNG, atomically. Returns the path."""
-    from ..data.format import atomic_write_bytes
-
     path = Path(path)
     if path.parent and not path.parent.exists():
         try:
@@ -332,8 +333,6 @@ def box_mesh(center_m: Sequence[float], size_m: Sequence[float] | float):
 
 def belief_mesh(model, joints_rad, resolution: int = 128):
     """The belief mesh of a :class:`~selfmodel.query.SelfModel` at one pose (coarse to fine)."""
-    from ..query.meshing import model_mesh
-
     return model_mesh(model, np.asarray(joints_rad, dtype=np.float64), resolution)
 
 
@@ -506,7 +505,7 @@ def render_damage(
     def as_mesh(m):
         if m is None:
             return None
-        return m if hasattr(m, "vertices") and hasattr(m, "faces") else belief_mesh(m, q, resolution)
+        return belief_mesh(m, q, resolution) if isinstance(m, SelfModel) else m
 
     panels = [(as_mesh(original), BELIEF_RGBA, "original belief"), (as_mesh(updated), UPDATED_RGBA, "updated belief"),
               (true_mesh, TRUE_RGBA, "true body")]

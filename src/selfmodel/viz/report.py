@@ -18,9 +18,16 @@ from typing import Any
 
 import numpy as np
 
+from .._io import atomic_write_bytes
+from ..data import Dataset
 from ..errors import SelfModelError
+from ..query.learned import LearnedSelfModel
+from ..query.open import open_run
+from ..robots.damage import damage_of_manifest, damaged_robot
+from ..run import RunFolder
+from . import render as R
 from .figures import (DAMAGE_FOLDERS, DAMAGE_PATTERNS, PAPER_TASKS, TASK_FOLDERS, TASK_PATTERNS, FigureResult,
-                      find_json, make_figures, task_bars)
+                      _paper_value, _read_json, find_json, make_figures, task_bars)
 
 #: The paper's headline numbers (see ../shared/reference/figures.md).
 PAPER = {
@@ -33,9 +40,9 @@ PAPER = {
 
 
 def _runs_under(root: Path) -> list[Path]:
-    if (root / "run.json").exists():
+    if RunFolder(root).exists():
         return [root]
-    return sorted(p for p in root.iterdir() if p.is_dir() and (p / "run.json").exists())
+    return sorted(p for p in root.iterdir() if p.is_dir() and RunFolder(p).exists())
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -73,8 +80,6 @@ def _eval_table(ev: dict) -> str:
 
 
 def _task_table(path: Path) -> str:
-    from .figures import _paper_value, _read_json
-
     try:
         bars = task_bars(_read_json(path))
     except SelfModelError as e:
@@ -95,26 +100,17 @@ def _task_table(path: Path) -> str:
 
 def _renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tuple[list[tuple[str, Path]], list[str]]:
     """Belief vs true at the first evaluated test pose and an interpolation strip."""
-    from ..data import Dataset
-    from ..query.learned import LearnedSelfModel
-    from ..robots import load_robot, spec_from_record
-    from . import render as R
-
     made, missing = [], []
     try:
-        model = LearnedSelfModel.load(run)
-        robot = load_robot(spec_from_record(model.record["robot"]))
+        model, robot, ds = open_run(run)
     except SelfModelError as e:
         return [], [f"renders of {run.name}: {e}"]
     try:
         qs = None
-        try:
-            ds = Dataset(model.record["dataset"]["path"])
-            test = [i for i in model.record.get("split", {}).get("test", []) if i < len(ds)]
+        if ds is not None:
+            test = [i for i in model.record.split["test"] if i < len(ds)]
             if test:
                 qs = ds.joints_rad[np.asarray(test[:2])]
-        except SelfModelError:
-            pass
         if qs is None or len(qs) < 2:
             rng = np.random.default_rng(0)
             qs = rng.uniform(robot.q_lower_rad, robot.q_upper_rad, (2, robot.dof)) * 0.5
@@ -150,20 +146,13 @@ def _renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tup
 
 def adapted_runs(run: Path) -> list[Path]:
     """Runs adapted from ``run`` to a changed robot: ``RUN-damage/*/adapt.json`` (the demo's)."""
-    sib = run.parent / f"{run.name}-damage"
-    return sorted(p.parent for p in sib.glob("*/adapt.json")) if sib.is_dir() else []
+    sib = RunFolder(run).damage
+    return sorted(p.parent for p in sib.glob(f"*/{RunFolder.ADAPT}")) if sib.is_dir() else []
 
 
 def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96) -> tuple[list[tuple[str, Path]], list[str]]:
     """Fig. 8B for each run adapted from ``run``: the original belief, the updated belief and the
     changed robot's true body at a held-out commanded pose."""
-    import json
-
-    from ..collect.damage import damage_of_manifest, damaged_robot
-    from ..data import Dataset
-    from ..query.learned import LearnedSelfModel
-    from . import render as R
-
     made, missing = [], []
     adapted = adapted_runs(run)
     if not adapted:
@@ -175,7 +164,7 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96)
     for k, ad in enumerate(adapted):
         body = None
         try:
-            rec = json.loads((ad / "adapt.json").read_text())
+            rec = json.loads(RunFolder(ad).adapt.read_text())
             ds = Dataset(rec.get("eval_data") or rec["data"])
             if ds.manifest.get("source", "sim") != "sim":
                 missing.append(f"damage render of {ad.name}: {ds.path} is a recording (no true body to draw)")
@@ -191,7 +180,7 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96)
         except (OSError, ValueError, KeyError, TypeError, IndexError, SelfModelError) as e:
             missing.append(f"damage render of {ad}: {e}")
         finally:
-            if body is not None and hasattr(body, "close"):
+            if body is not None:
                 body.close()
     return made, missing
 
@@ -199,9 +188,7 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96)
 def _first_avoid_answer(run: Path):
     """(task, dense joint path (T, dof), obstacle box) of the first proposed plan in
     RUN/tasks/avoid-*.json, or None."""
-    import json
-
-    for f in sorted((run / "tasks").glob("avoid-*.json")):
+    for f in sorted(RunFolder(run).tasks.glob("avoid-*.json")):
         try:
             res = json.loads(f.read_text())
             for rule in res.get("rules", {}).values():
@@ -234,7 +221,7 @@ def write_report(run_root, renders: bool = True, resolution: int = 96) -> Path:
         raise SelfModelError(f"run path is not a folder: {root}")
     runs = _runs_under(root)
     t0 = time.perf_counter()
-    fig_root = root / "figures"
+    fig_root = RunFolder(root).figures
     sections, missing, figures_named = [], [], []
 
     def fig_html(caption: str, path: Path) -> str:
@@ -248,14 +235,14 @@ def write_report(run_root, renders: bool = True, resolution: int = 96) -> Path:
         out = fig_root if run == root else fig_root / run.name
         parts = [f"<h2>Run <code>{_esc(run.name)}</code></h2>"]
         try:
-            rec = json.loads((run / "run.json").read_text())
-            st = rec.get("status", {})
-            parts.append(f"<p>Preset <b>{_esc(rec.get('preset', '?'))}</b>, {st.get('step', '?')} steps, "
-                         f"{float(st.get('seconds', 0)) / 60:.1f} min of training"
-                         f"{'' if st.get('done') else ' (not finished)'}.</p>")
-        except (OSError, json.JSONDecodeError, ValueError, TypeError):
+            rec = RunFolder(run).read()
+            st = rec.status
+            parts.append(f"<p>Preset <b>{_esc(rec.preset)}</b>, {st.step} steps, "
+                         f"{st.seconds / 60:.1f} min of training"
+                         f"{'' if st.done else ' (not finished)'}.</p>")
+        except SelfModelError:
             pass
-        ev_path = run / "eval.json"
+        ev_path = RunFolder(run).eval_json
         if ev_path.exists():
             try:
                 parts.append(_eval_table(json.loads(ev_path.read_text())))
@@ -316,9 +303,7 @@ stages have run. Orange is the belief, blue the true robot.</p>
 <p class="note">Damage files found: {len(damage_files)}. Written by <code>selfmodel report</code> in {time.perf_counter() - t0:.1f} s.</p>
 </body></html>
 """
-    from ..data.format import atomic_write_bytes
-
-    path = root / "report.html"
+    path = RunFolder(root).report
     atomic_write_bytes(path, page.encode())
     for p in figures_named:  # the promise of the module docstring
         if not Path(p).exists():

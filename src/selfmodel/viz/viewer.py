@@ -33,6 +33,16 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import SelfModelError
+from ..query.base import SelfModel
+from ..query.learned import LearnedSelfModel
+from ..query.meshing import model_mesh
+from ..query.oracle import DifferentiableOracle
+from ..query.open import open_run
+from ..run import RunFolder
+from ..tasks.ee_head import EEPredictor
+from ..tasks.geometry import Box, box_surface_points
+from ..tasks.planning import CollisionChecker
+from .figures import damage_files
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 BELIEF_RGB = (237, 140, 51)
@@ -130,21 +140,18 @@ def tasks_api() -> tuple[dict[str, Callable], str]:
     return found, note
 
 
-def load_ee_predictor(run_dir: Path | None, model=None):
-    """An end-effector predictor (torch (B, dof) -> (B, 3)): the run's EE head saved by
-    ``selfmodel ee-head`` (:class:`selfmodel.tasks.ee_head.EEPredictor`), else the model's own
-    exact EE point when it has one (the differentiable oracle), else None."""
-    try:
-        from selfmodel.tasks.ee_head import EEPredictor
-    except Exception:
-        EEPredictor = None
-    if EEPredictor is not None and run_dir is not None and model is not None and hasattr(model, "normalizer"):
+def load_ee_predictor(run_dir: Path | None, model: SelfModel) -> EEPredictor | None:
+    """An end-effector predictor (torch (B, dof) -> (B, 3)): for a learned model the run's EE
+    head saved by ``selfmodel ee-head`` (:class:`selfmodel.tasks.ee_head.EEPredictor`), for the
+    differentiable oracle its exact EE point; None when there is neither (or the head does not
+    load)."""
+    if isinstance(model, DifferentiableOracle):
+        return EEPredictor.exact(model)
+    if isinstance(model, LearnedSelfModel) and run_dir is not None and RunFolder(run_dir).ee_head.exists():
         try:
-            return EEPredictor.from_run(run_dir, model=model)
-        except Exception:
-            pass
-    if callable(getattr(model, "ee_position", None)):
-        return EEPredictor.exact(model) if EEPredictor is not None else model.ee_position
+            return EEPredictor.from_run(run_dir, model=model, record=model.record)
+        except SelfModelError:
+            return None
     return None
 
 
@@ -152,8 +159,6 @@ def damage_summary(run_dir: Path | None) -> str:
     """Markdown of the damage diagnosis found in the run folder's JSON (empty if none)."""
     if run_dir is None:
         return ""
-    from .figures import damage_files
-
     lines = []
     for f in damage_files(run_dir)[:4]:
         try:
@@ -189,8 +194,8 @@ class SelfModelViewer:
 
     Args:
         model: any :class:`~selfmodel.query.SelfModel`.
-        robot: the true robot (:class:`~selfmodel.robots.Robot`) for the true-body toggle, the
-            joint limits and the EE point; None hides those.
+        robot: the true robot (:class:`~selfmodel.robots.Robot`) for the true-body toggle; None
+            hides it. The sliders span the model's :attr:`~selfmodel.query.SelfModel.joint_limits_rad`.
         dataset: a :class:`~selfmodel.data.Dataset` for the observed-cloud toggle, or None.
         run_dir: the run folder (EE head, damage JSON), or None.
         host, port: where to listen (port 0: any free port; see :attr:`port`).
@@ -214,13 +219,7 @@ class SelfModelViewer:
         self.cloud_points = int(cloud_points)
         self.verbose = verbose
         dof = model.dof
-        if robot is not None:
-            self.q_lower, self.q_upper = np.asarray(robot.q_lower_rad, float), np.asarray(robot.q_upper_rad, float)
-        elif getattr(model, "normalizer", None) is not None:
-            self.q_lower = np.asarray(model.normalizer.q_lower_rad, float)
-            self.q_upper = np.asarray(model.normalizer.q_upper_rad, float)
-        else:
-            self.q_lower, self.q_upper = np.full(dof, -np.pi), np.full(dof, np.pi)
+        self.q_lower, self.q_upper = model.joint_limits_rad
         q0 = np.zeros(dof) if initial_joints is None else np.asarray(initial_joints, float).reshape(dof)
         self.q = np.clip(q0, self.q_lower, self.q_upper)
         self.server = None
@@ -354,10 +353,6 @@ class SelfModelViewer:
             gui["damage"] = s.gui.add_markdown(dmg or self._damage_note())
 
     def _damage_note(self) -> str:
-        try:
-            import selfmodel.damage  # noqa: F401
-        except Exception:
-            return "_selfmodel.damage is not available._"
         run = self.run_dir or "RUN"
         return f"_No diagnosis in the run folder: run `selfmodel diagnose --run {run} --data OBS` to make one._"
 
@@ -466,8 +461,6 @@ class SelfModelViewer:
                     self._cond.notify_all()
 
     def _update_mesh(self, q: np.ndarray, resolution: int) -> None:
-        from ..query.meshing import model_mesh
-
         self.q = np.asarray(q, float)
         t0 = time.perf_counter()
         try:
@@ -532,20 +525,12 @@ class SelfModelViewer:
                   "robot": self.robot}
         if self.ee_predictor is not None:
             values["ee"] = self.ee_predictor
-        try:
-            from selfmodel.tasks.problems import Box
-
-            box = Box(tuple(map(float, ctr)), (size, size, size))
-        except Exception:
-            box = {"center_m": ctr.tolist(), "size_m": [size] * 3}
+        box = Box(tuple(map(float, ctr)), (size, size, size))
         values.update(box=box, obstacle=box)
         return values
 
     def _checker(self, values: dict[str, Any]):
         """The collision checker of :mod:`selfmodel.tasks.planning` for the obstacle box."""
-        from selfmodel.tasks.planning import CollisionChecker
-        from selfmodel.tasks.problems import box_surface_points
-
         return CollisionChecker(self.model, box_surface_points(values["box"]), limits=(self.q_lower, self.q_upper))
 
     def _run_task(self, name: str) -> dict:
@@ -621,38 +606,12 @@ class SelfModelViewer:
 
 def serve_run(run_dir: Path, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
               resolution: int = 80, preview_resolution: int = 40, oracle: bool = False) -> SelfModelViewer:
-    """A started viewer of a run folder's learned model (``oracle``: the exact SDF instead),
-    with its robot and dataset when they can be found."""
-    from ..robots import load_robot, spec_from_record
-
+    """A started viewer of a run folder's learned model (``oracle``: the exact SDF instead,
+    differentiable w.r.t. the joints so that the touch tasks can descend on it), with its robot
+    and dataset when they can be found (a URDF or a dataset that moved: no true body, no
+    observed cloud)."""
     run_dir = Path(run_dir)
-    if not run_dir.exists():
-        raise SelfModelError(f"run folder not found: {run_dir}")
-    if not (run_dir / "run.json").exists():
-        raise SelfModelError(f"{run_dir} is not a selfmodel run (no run.json)")
-    from ..query.learned import LearnedSelfModel
-
-    model = LearnedSelfModel.load(run_dir)
-    robot = None
-    try:
-        robot = load_robot(spec_from_record(model.record["robot"]))
-    except Exception:  # a URDF that moved: the viewer works without the true body
-        robot = None
-    dataset = None
-    try:
-        from ..data import Dataset
-
-        dataset = Dataset(model.record["dataset"]["path"])
-    except Exception:  # the dataset moved or was deleted: no observed cloud
-        dataset = None
-    if oracle:
-        if robot is None:
-            raise SelfModelError("the oracle needs the run's robot, which cannot be loaded")
-        try:  # differentiable w.r.t. the joints, so that the touch tasks can descend on it
-            from ..tasks.kinematics import DifferentiableOracle as Oracle
-        except Exception:
-            from ..query.oracle import OracleSelfModel as Oracle
-        model = Oracle(robot)
+    model, robot, dataset = open_run(run_dir, oracle=oracle, robot_required=False)
     v = SelfModelViewer(model, robot, dataset, run_dir, host=host, port=port, allow_remote=allow_remote,
                         resolution=resolution, preview_resolution=preview_resolution)
     return v.start()

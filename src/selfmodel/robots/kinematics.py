@@ -1,18 +1,17 @@
-"""Exact, batched, differentiable forward kinematics of a :class:`~selfmodel.robots.Robot` in torch,
-and the oracle self-model made differentiable w.r.t. the joints with it.
+"""Exact, batched, differentiable forward kinematics of a :class:`~selfmodel.robots.Robot` in torch.
 
-:class:`OracleSelfModel` takes its link frames from PyBullet (numpy, one pose at a time), so
-its SDF has no gradient w.r.t. the joints. For the planning tasks on the oracle (the upper
-bound of every learned model) we need that gradient; :class:`TorchKinematics` computes the
-same link frames in torch by the product-of-exponentials formula
+:class:`~selfmodel.robots.Robot` takes its link frames from PyBullet (numpy, one pose at a
+time), so nothing computed from them has a gradient w.r.t. the joints. :class:`TorchKinematics`
+computes the same link frames in torch by the product-of-exponentials formula
 
-    T_k(q) = exp(xi_1 q_1) ... exp(xi_j q_j) T_k(0)     (j: the active joints above link k)
+    T_world_link_k(q) = exp(xi_1 q_1) ... exp(xi_j q_j) T_world_link_k(0)     (j: the active joints above link k)
 
-where ``T_k(0)`` are PyBullet's link frames at the home pose (active joints 0, held joints at
-their held values) and ``xi_j`` is joint j's world twist at the home pose (its axis through the
-origin of its child link frame, both read from PyBullet). That is exact for revolute and
-prismatic joints (to float64 rounding; checked against PyBullet in the tests), batched over
-poses, and differentiable. :class:`DifferentiableOracle` is the oracle with these frames.
+where ``T_world_link_k(0)`` are PyBullet's link frames at the home pose (active joints 0, held
+joints at their held values) and ``xi_j`` is joint j's world twist at the home pose (its axis
+through the origin of its child link frame, both read from PyBullet). That is exact for revolute
+and prismatic joints (to float64 rounding; checked against PyBullet in the tests), batched over
+poses, and differentiable. :class:`selfmodel.query.oracle.DifferentiableOracle` is the exact
+oracle with these frames.
 
 This is ground truth: it is for the oracle upper bound and for scoring, never a learned model.
 """
@@ -24,8 +23,7 @@ import torch
 
 from .._quiet import import_pybullet
 from ..errors import SelfModelError
-from ..query.oracle import OracleSelfModel
-from ..robots.robot import Robot
+from .robot import Robot
 
 
 def _skew(w: torch.Tensor) -> torch.Tensor:
@@ -147,28 +145,4 @@ class TorchKinematics:
         return T
 
 
-class DifferentiableOracle(OracleSelfModel):
-    """:class:`OracleSelfModel` whose link frames come from :class:`TorchKinematics`: the same
-    exact SDF, now differentiable w.r.t. the joints as well as the points, and batched over
-    poses without a PyBullet call per pose.
-
-    It also has :meth:`ee_position` (exact, differentiable), the oracle's "end-effector head".
-    """
-
-    def __init__(self, robot: Robot, **kwargs) -> None:
-        super().__init__(robot, **kwargs)
-        self.kinematics = TorchKinematics(robot, dtype=self.compute_dtype)
-
-    def _move_to(self, device: torch.device) -> None:
-        super()._move_to(device)
-        self.kinematics.to(device)
-
-    def link_transforms(self, q: torch.Tensor) -> torch.Tensor:
-        return self.kinematics.link_transforms(q.to(self.compute_dtype))
-
-    def ee_position(self, q: torch.Tensor) -> torch.Tensor:
-        """Exact end-effector point (B, 3), world metres; torch in, torch out (differentiable)."""
-        return self.kinematics.ee_position(q.to(device=self.device, dtype=self.compute_dtype))
-
-    def __repr__(self) -> str:
-        return f"DifferentiableOracle({self.robot.name}, dof={self.dof}, device={self.device})"
+__all__ = ["TorchKinematics"]

@@ -1,0 +1,201 @@
+"""Noise: the fast model on clean and on realistically noisy depth, side by side (issue "Ready
+for a real arm").
+
+Datasets of the built-in wx200 from the same seed: clean; with the D435-like sensor model
+(`collect --noise`: depth noise growing with distance, a calibration error per camera, grazing
+dropout); and noisy with the joints read 30 ms before each depth frame while the arm moves.
+The fast preset trains on each for the same budget, two at a time on one core each; its
+belief is scored against the TRUE mesh (never the noisy cloud). Beside it: the same training
+without the visibility labels and the camera self-calibration (the targets of earlier
+versions), the nearest-neighbour baseline, and the exact oracle meshed the same way (the
+floor of Chamfer-L1 at 256^3). The learned camera corrections are scored against the
+simulated calibration errors (mean over the cameras removed: a common error of all cameras
+cannot be told from the robot standing elsewhere).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = {
+    # name: (dataset key, training overrides)
+    "clean": ("clean", {}),
+    "noisy": ("noisy", {}),
+    "noisy, earlier targets": ("noisy", {"calibrate_cameras": False, "samples": {"free_space": False}}),
+    "noisy + 30 ms joint lag": ("lag", {}),
+}
+LAG_S = 0.03
+
+
+def _train(data: str, out: str, minutes: float, over: dict) -> None:
+    from dataclasses import replace
+
+    from selfmodel.train import preset_config, train
+
+    over = dict(over)
+    samples = over.pop("samples", {})
+    cfg = preset_config("fast", minutes=minutes, threads=1, **over)
+    cfg = replace(cfg, samples=replace(cfg.samples, **samples))
+    train(data, out, cfg, overwrite=Path(out).exists(), progress=False)
+
+
+def _datasets(work: Path, poses: int) -> dict[str, Path]:
+    from selfmodel.data.collect_job import collect_dataset, rig_for
+    from selfmodel.robots import load_robot
+
+    robot = load_robot("wx200")
+    out = {}
+    for key, noise, lag in (("clean", False, None), ("noisy", True, None), ("lag", True, LAG_S)):
+        d = work / f"noise-wx200-{poses}-{key}"
+        collect_dataset(d, robot, poses, rig=rig_for(robot, None, noise, None, lag), workers=2, seed=0,
+                        resume=(d / "dataset.json").exists(), progress=True)
+        out[key] = d
+    robot.close()
+    return out
+
+
+def _oracle_floor(data: Path, poses: list[int], resolution: int = 256, samples: int = 100_000) -> float:
+    """Chamfer-L1 (m) of the exact oracle meshed like the belief, against the true mesh."""
+    import trimesh
+
+    from selfmodel.data import Dataset
+    from selfmodel.query.evaluate import chamfer_l1
+    from selfmodel.query.meshing import model_mesh
+    from selfmodel.query.oracle import OracleSelfModel
+
+    ds = Dataset(data)
+    oracle = OracleSelfModel(ds.robot)
+    vals = []
+    for s, i in enumerate(poses):
+        q = ds[i].joints_rad
+        pred = np.asarray(trimesh.sample.sample_surface(model_mesh(oracle, q, resolution), samples, seed=2 * s)[0])
+        true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), samples, seed=2 * s + 1)[0])
+        vals.append(chamfer_l1(pred, true)[0])
+    return float(np.mean(vals))
+
+
+def _camera_report(run: Path, data: Path) -> dict | None:
+    """Learned camera corrections against the simulated calibration errors (ground truth)."""
+    from selfmodel.collect.rig import RigConfig
+    from selfmodel.collect.simulator import Simulator
+    from selfmodel.data import Dataset
+    from selfmodel.train.calibration import calibration_errors, simulated_errors
+
+    rec = json.loads((run / "run.json").read_text())
+    if "camera_calibration" not in rec:
+        return None
+    ds = Dataset(data)
+    sim = Simulator(ds.robot, RigConfig.from_dict(ds.manifest["rig"]), ds.bounds_m, seed=int(ds.manifest["seed"]))
+    truth = simulated_errors(sim.T_nominal, sim.T_true)
+    return calibration_errors(rec["camera_calibration"], truth)
+
+
+def run(quick: bool, work: Path) -> dict:
+    if quick:  # `make bench-quick` stays within its 10 minutes
+        return {"skipped": "not measured by the quick benchmark; `make bench` measures it"}
+    return measure(work)
+
+
+def measure(work: Path, poses: int = 3000, minutes: float = 15.0, n_eval: int = 10) -> dict:
+    import multiprocessing as mp
+
+    from selfmodel.query.evaluate import EvalConfig, evaluate
+
+    t0 = time.perf_counter()
+    data = _datasets(work, poses)
+    collect_s = time.perf_counter() - t0
+    ctx = mp.get_context("spawn")
+    outs = {name: work / f"noise-{name.replace(' ', '_').replace(',', '').replace('+', 'plus')}" for name in VARIANTS}
+    names = list(VARIANTS)
+    for k in range(0, len(names), 2):  # two at a time, one core each
+        procs = [ctx.Process(target=_train, args=(str(data[VARIANTS[n][0]]), str(outs[n]), minutes, VARIANTS[n][1]))
+                 for n in names[k : k + 2]]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+            if p.exitcode != 0:
+                raise SystemExit(f"training failed (exit {p.exitcode})")
+    res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
+    for n in names:
+        d = data[VARIANTS[n][0]]
+        ev = evaluate(outs[n], d, EvalConfig(poses=n_eval), progress=True)
+        rec = json.loads((outs[n] / "run.json").read_text())
+        res["variants"][n] = {"dataset": str(d), "overrides": VARIANTS[n][1], "summary": ev["summary"],
+                              "train_status": rec["status"], "bound": rec.get("bound"),
+                              "cameras": _camera_report(outs[n], d)}
+    test = [int(i) for i in json.loads((outs["clean"] / "run.json").read_text())["split"]["test"][:n_eval]]
+    res["oracle_chamfer_m"] = _oracle_floor(data["clean"], test)
+    return res
+
+
+def render(r: dict) -> str:
+    if "skipped" in r:
+        return f"## Noise\n\n{r['skipped']}.\n"
+    V = r["variants"]
+    names = list(V)
+
+    def cell(n, k, scale=1e3, fmt="{:.1f}"):
+        s = V[n]["summary"].get(k)
+        return "—" if s is None else fmt.format(s["mean"] * scale)
+
+    def pct(n, k):
+        return cell(n, k, 100, "{:.1f}%")
+
+    rows = [
+        ("Chamfer-L1 to the true mesh, 256^3 (mm)", lambda n: cell(n, "chamfer_true", fmt="{:.2f}"),
+         f"<= 3 mm on noisy data (target); exact oracle meshed the same way: {r['oracle_chamfer_m'] * 1e3:.2f}"),
+        ("Belief surface to the true mesh (mm, mean)", lambda n: cell(n, "accuracy_true", fmt="{:.2f}"), "ghost surfaces raise it"),
+        ("Occupancy IoU", lambda n: cell(n, "iou", 1, "{:.3f}"), ">= 0.9 (target); oracle 1"),
+        ("Mean |belief SDF| on the true surface (mm)", lambda n: cell(n, "surface_abs_sdf", fmt="{:.2f}"), "oracle 0"),
+        ("p95 of it (mm)", lambda n: cell(n, "surface_abs_sdf_p95", fmt="{:.1f}"), "<= 3 mm on wx200 (target, clean)"),
+        ("True surface > 5 mm from the belief", lambda n: pct(n, "surface_far_share"), "<= 2% on wx200 (target, clean)"),
+        ("True surface unseen by the pose (> 1 cm from its cloud)", lambda n: pct(n, "unseen_share"), "—"),
+        ("|belief SDF| there / on the seen surface (mm)",
+         lambda n: f"{cell(n, 'unseen_abs_sdf')} / {cell(n, 'seen_abs_sdf')}", "—"),
+        ("SDF error vs oracle within 1 cm / 1-5 cm (mm)",
+         lambda n: f"{cell(n, 'sdf_mae_near')} / {cell(n, 'sdf_mae_mid')}", "oracle 0"),
+        ("Error bound coverage (seen / unseen surface)",
+         lambda n: f"{pct(n, 'bound_coverage')} ({pct(n, 'bound_coverage_seen')} / {pct(n, 'bound_coverage_unseen')})",
+         ">= 95% (target)"),
+        ("Mean bound (seen / unseen, mm)",
+         lambda n: f"{cell(n, 'bound_mean')} ({cell(n, 'bound_mean_seen')} / {cell(n, 'bound_mean_unseen')})", "—"),
+        ("Nearest-neighbour baseline, to the true mesh (mm)", lambda n: cell(n, "nn_chamfer_true", fmt="{:.1f}"), "paper's baseline"),
+        ("Training steps in the budget", lambda n: f"{V[n]['train_status']['step']:,}", "—"),
+        ("Preparation before the budget (s)", lambda n: f"{V[n]['train_status'].get('prep_seconds', 0):.0f}", "—"),
+    ]
+    lines = [
+        "## Noise\n",
+        f"wx200, {r['poses']:,} poses per dataset (same seed), the fast preset trained {r['minutes']:g} min per dataset, "
+        f"two at a time on one core each, scored on {r['eval_poses']} test poses against the TRUE mesh. "
+        "'noisy' is `collect --noise` (D435-like depth noise 0.002 z^2, a 0.3 deg / 2 mm calibration error per camera, "
+        f"grazing dropout 65-85 deg); the lag variant also reads the joints {LAG_S * 1e3:.0f} ms before each frame while "
+        "the arm moves at up to 0.5 rad/s per joint. 'earlier targets': the same training without the visibility labels "
+        "and the camera self-calibration.\n",
+        "| Figure | " + " | ".join(names) + " | Target / reference |",
+        "|---|" + "---|" * len(names) + "---|",
+    ]
+    for title, f, ref in rows:
+        lines.append(f"| {title} | " + " | ".join(f(n) for n in names) + f" | {ref} |")
+    lines.append("")
+    for n in names:
+        cams = V[n].get("cameras")
+        if not cams:
+            continue
+        c = cams["cameras"]
+        lines += [
+            f"Camera self-calibration ({n}): the simulated error of each camera (mean over cameras removed) against "
+            f"what remains after the learned correction; displacement at {cams['lever_m']} m from the camera.",
+            "",
+            "| camera | " + " | ".join(str(i) for i in range(len(c))) + " |",
+            "|---|" + "---|" * len(c),
+            "| simulated rotation (deg) / left after correction | " + " | ".join(f"{x['true_rotation_deg']:.2f} / {x['rotation_error_deg']:.2f}" for x in c) + " |",
+            "| simulated translation (mm) / left | " + " | ".join(f"{x['true_translation_mm']:.1f} / {x['translation_error_mm']:.1f}" for x in c) + " |",
+            f"| shift at {cams['lever_m']} m (mm) / left | " + " | ".join(f"{x['true_shift_at_lever_mm']:.1f} / {x['shift_error_at_lever_mm']:.1f}" for x in c) + " |",
+            "",
+        ]
+    return "\n".join(lines)

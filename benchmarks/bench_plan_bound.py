@@ -1,0 +1,69 @@
+"""Plan with the error bound: avoid the paper's cube with ``margin_m="bound"`` (the model's own
+calibrated error bound plus a floor for the obstacle's point spacing) against the fixed 2 cm
+margin, on the same seeded tasks, executed densely in the true geometry (issue "Ready for a
+real arm", item 3). The models are the noise stage's fast runs (clean and noisy data), which
+carry their evidence and bound."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+RUNS = {"clean data": "noise-clean", "noisy data": "noise-noisy"}
+
+
+def run(quick: bool, work: Path) -> dict:
+    import torch
+
+    from selfmodel.run import RunFolder
+    from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
+    from selfmodel.tasks.experiment import load_subject, run_avoid
+
+    torch.set_num_threads(1)
+    n = 20 if quick else 1000
+    res: dict = {"n": n, "seed": 0, "runs": {}}
+    for label, folder in RUNS.items():
+        run_dir = work / folder
+        if not RunFolder(run_dir).exists():
+            res["runs"][label] = {"skipped": f"no run at {run_dir}: run the noise stage first"}
+            continue
+        if not RunFolder(run_dir).ee_head.exists():
+            train_ee_head(run_dir, False, EEHeadConfig(steps=3000))
+        subject = load_subject(run_dir)
+        entry = {"run": str(run_dir)}
+        for name, margin in (("fixed 2 cm", 0.02), ("bound", "bound")):
+            t0 = time.perf_counter()
+            print(f"[bench plan_bound] {label}, margin {name} ({n} tasks)", flush=True)
+            out = run_avoid(subject, n, 0, rules=("min",), margin_m=margin)
+            r = out["rules"]["min"]
+            rows = r.pop("rows")
+            secs = sorted(x["seconds"] for x in rows)
+            r["median_seconds"] = secs[len(secs) // 2]
+            r["p95_seconds"] = secs[min(len(secs) - 1, int(0.95 * len(secs)))]
+            r["wall_s"] = time.perf_counter() - t0
+            entry[name] = r
+        res["runs"][label] = entry
+    return res
+
+
+def render(r: dict) -> str:
+    lines = [f"## Plan with the error bound (wx200, avoid the cube, {r['n']:,} seeded tasks, RRTConnect, min rule)\n",
+             "Executed densely (2 mrad) in the true geometry; 'collision-free' counts the proposed plans that never "
+             "touch the cube. The bound margin is the model's calibrated bound at every obstacle point plus a 15 mm "
+             "floor for the obstacle's 2 cm point spacing and the travel between checked states.\n",
+             "| Model | Margin | Proposed | Collision-free (target: all) | Min clearance in ground truth (mm) | "
+             "Time per plan, mean / median / p95 (s) |",
+             "|---|---|---|---|---|---|"]
+    for label, e in r["runs"].items():
+        if "skipped" in e:
+            lines.append(f"| {label} | — | {e['skipped']} | | | |")
+            continue
+        for name in ("fixed 2 cm", "bound"):
+            x = e[name]
+            md = x.get("min_distance") or {}
+            lines.append(
+                f"| {label} | {name} | {x['proposed']} / {r['n']} | {x['collision_free']} / {x['proposed']} | "
+                f"{(md.get('mean') or 0) * 1e3:.1f} | {x['seconds']['mean']:.2f} / {x['median_seconds']:.2f} / "
+                f"{x['p95_seconds']:.2f} |")
+    lines.append("")
+    return "\n".join(lines)

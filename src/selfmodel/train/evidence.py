@@ -1,0 +1,227 @@
+"""Where the body was seen, and a calibrated bound on the error of its signed distance.
+
+A learned body is only as good as what the cameras showed of it. After training, the cloud
+points of the training poses are brought into the frame of the part that explains each of
+them (the part whose signed distance is smallest there) and counted on a coarse voxel grid per
+part: the part's *evidence*. Its distance transform tells, for any point of a part's frame,
+how far the nearest observed surface of that part is. For a query point ``x`` at joints ``q``
+with predicted distance ``d``, explained by part ``k``,
+
+    gap(x, q) = max(0, E_k(x_k) - |d|)
+
+is how much farther the nearest evidence is than the surface the model believes in: about 0
+where the model's nearby surface was observed, and large where it was never seen (then the
+surface there is the network's guess).
+
+The bound is a function of that gap, calibrated like a conformal predictor on the validation
+poses (never trained on): their targets near the observed surface give residuals ``|sdf -
+target|``, binned by gap; the bound of a bin is the finite-sample 95% quantile of its
+residuals, made non-decreasing in the gap; beyond the largest calibrated gap it grows one for
+one with the gap (the surface can be anywhere up to the nearest evidence). The validation
+targets themselves are noisy, which makes the bound conservative. Everything is in network
+units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class EvidenceConfig:
+    """How the evidence grids and the bound are made."""
+
+    enabled: bool = True
+    """Build the evidence and calibrate the bound at the end of training (fast preset)."""
+    voxel: float = 0.02
+    """Voxel size of the evidence grids, network units (0.02 is 9 mm for the wx200)."""
+    margin: float = 0.25
+    """The grids extend this far beyond a part's evidence, network units."""
+    poses: int = 1000
+    """Training poses (at most) whose cloud points make the evidence."""
+    min_poses: int = 2
+    """A voxel is evidence when points of at least this many poses fall in it."""
+    coverage: float = 0.95
+    """Target share of points whose true error lies within the bound."""
+    bins: int = 10
+    """Calibration bins over the gap."""
+    calibration_poses: int = 100
+    """Validation poses (at most) used for the calibration."""
+    band: float = 0.11
+    """Calibrate on validation targets within this distance of the observed surface, network
+    units (0.11 is 5 cm for the wx200)."""
+
+
+class Evidence(torch.nn.Module):
+    """Per part: a distance-to-evidence grid in the part's frame, and the calibrated bound."""
+
+    def __init__(self, grids: list[torch.Tensor], lows: torch.Tensor, voxel: float, gap_edges: torch.Tensor,
+                 bound_values: torch.Tensor):
+        super().__init__()
+        self.K = len(grids)
+        shape = np.max([g.shape for g in grids], axis=0)
+        padded = torch.full((self.K, 1, *map(int, shape)), float("inf"))
+        for k, g in enumerate(grids):
+            padded[k, 0, : g.shape[0], : g.shape[1], : g.shape[2]] = g
+        # beyond a part's own grid (padding), the distance is at least to the grid's edge
+        self.register_buffer("grids", torch.nan_to_num(padded, posinf=float(voxel * max(shape))))
+        self.register_buffer("lows", lows.float())
+        self.register_buffer("gap_edges", gap_edges.float())
+        self.register_buffer("bound_values", bound_values.float())
+        self.voxel = float(voxel)
+
+    # ----- persistence ----------------------------------------------------------------------
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"grids": self.grids.half(), "lows": self.lows, "gap_edges": self.gap_edges,
+                "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel])}
+
+    @classmethod
+    def from_state(cls, t: dict[str, torch.Tensor]) -> "Evidence":
+        ev = cls.__new__(cls)
+        torch.nn.Module.__init__(ev)
+        ev.K = int(t["grids"].shape[0])
+        ev.register_buffer("grids", t["grids"].float())
+        ev.register_buffer("lows", t["lows"].float())
+        ev.register_buffer("gap_edges", t["gap_edges"].float())
+        ev.register_buffer("bound_values", t["bound_values"].float())
+        ev.voxel = float(t["voxel"][0])
+        return ev
+
+    # ----- queries --------------------------------------------------------------------------
+    def distance(self, x_part: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+        """Distance (M,) from part-frame points (M, 3) to the evidence of their part (M,)."""
+        D, H, W = self.grids.shape[2:]
+        size = torch.tensor([D, H, W], dtype=x_part.dtype, device=x_part.device)
+        out = torch.empty(len(x_part), dtype=x_part.dtype, device=x_part.device)
+        for k in range(self.K):
+            m = part == k
+            if not bool(m.any()):
+                continue
+            g = (x_part[m] - self.lows[k]) / self.voxel  # voxel coordinates, centres at integers
+            inside = g.clamp(torch.zeros_like(size), size - 1)
+            outside = (g - inside).norm(dim=-1) * self.voxel
+            # grid_sample wants (x, y, z) = (W, H, D) in [-1, 1], corners aligned
+            n = 2 * inside / (size - 1).clamp_min(1) - 1
+            v = torch.nn.functional.grid_sample(self.grids[k : k + 1].to(x_part.dtype), n.flip(-1).view(1, -1, 1, 1, 3),
+                                                align_corners=True, mode="bilinear", padding_mode="border")
+            out[m] = v.view(-1) + outside
+        return out
+
+    def bound(self, gap: torch.Tensor) -> torch.Tensor:
+        """The calibrated bound (network units) for gaps (...)."""
+        e, b = self.gap_edges.to(gap.dtype), self.bound_values.to(gap.dtype)
+        i = torch.bucketize(gap.contiguous(), e[1:-1])
+        out = b[i]
+        beyond = gap > e[-1]
+        return torch.where(beyond, b[-1] + (gap - e[-1]), out)
+
+
+def _part_frame(net, x: torch.Tensor, q: torch.Tensor):
+    """Nearest part (B, N), its part-frame points (B, N, 3) and the SDF (B, N) of points."""
+    R, t = net.kinematic(q)
+    d_parts = net.part_sdf(x, R, t)  # (B, K, N)
+    k = d_parts.argmin(dim=1)
+    d = net.combine(d_parts)
+    Rk = torch.gather(R, 1, k[..., None, None].expand(-1, -1, 3, 3))  # (B, N, 3, 3)
+    tk = torch.gather(t, 1, k[..., None].expand(-1, -1, 3))
+    x_k = torch.einsum("bnji,bnj->bni", Rk, x - tk)
+    return k, x_k, d
+
+
+@torch.no_grad()
+def gap(net, evidence: Evidence, x: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(SDF, gap), both (B, N) network units, of points x (B, N, 3) at joints q (B, dof)."""
+    k, x_k, d = _part_frame(net, x, q)
+    e = evidence.distance(x_k.reshape(-1, 3), k.reshape(-1)).view_as(d)
+    return d, (e - d.abs()).clamp_min(0)
+
+
+@torch.no_grad()
+def build_evidence(net, surface_x: np.ndarray, surface_q: np.ndarray, cfg: EvidenceConfig) -> tuple[list, torch.Tensor]:
+    """Distance-to-evidence grids per part from observed points (P, M, 3) at joints (P, dof),
+    network units (the points already corrected for the cameras' calibration)."""
+    from scipy.ndimage import distance_transform_edt
+
+    K = net.parts
+    pts = [[] for _ in range(K)]
+    pose_of = [[] for _ in range(K)]
+    for s in range(0, len(surface_x), 64):
+        x = torch.as_tensor(surface_x[s : s + 64], dtype=torch.float32)
+        q = torch.as_tensor(surface_q[s : s + 64], dtype=torch.float32)
+        k, x_k, _ = _part_frame(net, x, q)
+        for j in range(K):
+            m = (k == j).numpy()
+            pts[j].append(x_k.numpy()[m])
+            pose_of[j].append(np.broadcast_to(np.arange(s, s + len(x))[:, None], m.shape)[m])
+    grids, lows = [], []
+    for j in range(K):
+        P = np.concatenate(pts[j]) if pts[j] else np.zeros((0, 3))
+        if len(P) == 0:  # a part nothing shows: no evidence anywhere
+            grids.append(torch.full((2, 2, 2), float("inf")))
+            lows.append(torch.zeros(3))
+            continue
+        lo = P.min(0) - cfg.margin
+        hi = P.max(0) + cfg.margin
+        shape = np.ceil((hi - lo) / cfg.voxel).astype(int) + 1
+        idx = np.clip(np.round((P - lo) / cfg.voxel).astype(int), 0, shape - 1)
+        flat = np.ravel_multi_index(idx.T, shape)
+        pose = np.concatenate(pose_of[j])
+        # voxels seen in at least min_poses distinct poses
+        pairs = np.unique(flat.astype(np.int64) * (len(surface_x) + 1) + pose)
+        counts = np.bincount(pairs // (len(surface_x) + 1), minlength=int(np.prod(shape)))
+        occ = (counts >= cfg.min_poses).reshape(shape)
+        if not occ.any():
+            grids.append(torch.full((2, 2, 2), float("inf")))
+            lows.append(torch.zeros(3))
+            continue
+        dist = distance_transform_edt(~occ) * cfg.voxel
+        grids.append(torch.as_tensor(dist, dtype=torch.float32))
+        lows.append(torch.as_tensor(lo, dtype=torch.float32))
+    return grids, torch.stack(lows)
+
+
+@torch.no_grad()
+def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
+              q: np.ndarray, usable: np.ndarray) -> tuple[Evidence, dict]:
+    """The bound calibrated on validation samples x (P, S, 3) with targets t (P, S) at joints
+    q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
+    within ``cfg.band`` of the observed surface)."""
+    ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1))
+    res, gaps = [], []
+    for s in range(len(x)):
+        m = usable[s]
+        if not m.any():
+            continue
+        xs = torch.as_tensor(x[s][m][None], dtype=torch.float32)
+        qs = torch.as_tensor(q[s][None], dtype=torch.float32)
+        d, g = gap(net, ev, xs, qs)
+        res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy())
+        gaps.append(g[0].numpy())
+    r = np.concatenate(res) if res else np.zeros(0)
+    g = np.concatenate(gaps) if gaps else np.zeros(0)
+    if len(r) < 50:
+        edges, values = np.array([0.0, 1e9]), np.array([1.0])  # nothing to calibrate on: no trust
+    else:
+        qs = np.unique(np.quantile(g, np.linspace(0, 1, cfg.bins + 1)))
+        edges = np.concatenate([[0.0], qs[1:-1], [max(float(g.max()), 1e-6)]]) if len(qs) > 2 else np.array([0.0, max(float(g.max()), 1e-6)])
+        b = np.clip(np.searchsorted(edges[1:-1], g, side="left"), 0, len(edges) - 2)
+        values = np.zeros(len(edges) - 1)
+        for i in range(len(values)):
+            ri = np.sort(r[b == i])
+            if len(ri) == 0:
+                values[i] = values[i - 1] if i else float(np.quantile(r, cfg.coverage))
+                continue
+            rank = min(int(math.ceil((len(ri) + 1) * cfg.coverage)) - 1, len(ri) - 1)
+            values[i] = ri[rank]
+        values = np.maximum.accumulate(values)
+    ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values))
+    info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
+            "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g)).numpy())) if len(r) else float("nan")}
+    return ev, info
+
+
+__all__ = ["Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap"]

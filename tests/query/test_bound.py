@@ -1,0 +1,81 @@
+"""The calibrated error bound: sdf(x, q, return_bound=True)."""
+
+import numpy as np
+import pytest
+import torch
+
+from selfmodel.data import Dataset
+from selfmodel.errors import SelfModelError
+from selfmodel.query.learned import LearnedSelfModel
+from selfmodel.query.oracle import OracleSelfModel
+
+
+@pytest.fixture(scope="module")
+def model(box_arm_run):
+    return LearnedSelfModel.load(box_arm_run)
+
+
+def test_bound_comes_with_the_same_distances_batched_or_not(model):
+    assert model.has_bound
+    rng = np.random.default_rng(0)
+    lo, hi = model.bounds_m
+    p = rng.uniform(lo, hi, (3, 200, 3))
+    q = rng.uniform(*model.joint_limits_rad, (3, 1))
+    d, b = model.sdf(p, q, return_bound=True)
+    assert d.shape == b.shape == (3, 200)
+    assert np.allclose(d, model.sdf(p, q), atol=1e-6)
+    assert np.all(b >= 0) and np.all(np.isfinite(b))
+    singles = np.stack([model.sdf(p[i], q[i], return_bound=True)[1] for i in range(3)])
+    assert np.allclose(singles, b, atol=1e-6)
+    dt, bt = model.sdf(torch.as_tensor(p), torch.as_tensor(q), return_bound=True)
+    assert isinstance(bt, torch.Tensor) and np.allclose(bt.numpy(), b, atol=1e-6)
+
+
+def test_bound_covers_the_true_error_on_held_out_poses(model, box_arm_dataset):
+    ds = Dataset(box_arm_dataset)
+    oracle = OracleSelfModel(ds.robot)
+    rng = np.random.default_rng(1)
+    covered = []
+    for i in model.record.split["test"]:
+        pose = ds[int(i)]
+        # points within 5 cm of the true surface
+        s = pose.points_m[rng.integers(0, len(pose.points_m), 2000)]
+        p = s + pose.normals[rng.integers(0, len(pose.normals), 2000)] * rng.uniform(-0.05, 0.05, (2000, 1))
+        d, b = model.sdf(p, pose.joints_rad, return_bound=True)
+        err = np.abs(d - np.asarray(oracle.sdf(p, pose.joints_rad)))
+        covered.append(err <= b)
+    assert np.concatenate(covered).mean() > 0.85
+
+
+def test_bound_is_wider_where_no_camera_looked(model):
+    # the base box's underside rests on the hidden floor; its top face is in full view
+    q = np.array([0.3])
+    xy = np.random.default_rng(2).uniform(-0.08, 0.08, (300, 2))
+    under = np.c_[xy, np.full(300, 0.002)]
+    top = np.c_[xy * 0.5, np.full(300, 0.1)]
+    _, b_under = model.sdf(under, q, return_bound=True)
+    _, b_top = model.sdf(top, q, return_bound=True)
+    assert np.median(b_under) > 1.5 * np.median(b_top)
+
+
+def test_models_without_a_bound_say_so(box_arm_dataset, tmp_path, model):
+    from selfmodel.tasks.planning import CollisionChecker
+    from selfmodel.train import preset_config, train
+
+    run = train(box_arm_dataset, tmp_path / "paper", preset_config("paper", steps=2, points_per_pose=64, threads=1,
+                                                                   val_every_s=1e9, checkpoint_every_s=1e9), progress=False)
+    paper = LearnedSelfModel.load(run)
+    assert not paper.has_bound
+    with pytest.raises(SelfModelError, match="no error bound"):
+        paper.sdf(np.zeros((2, 3)), [0.0], return_bound=True)
+    with pytest.raises(SelfModelError, match="bound"):
+        CollisionChecker(paper, np.zeros((4, 3)) + 0.3, margin_m="bound")
+    oracle = OracleSelfModel(Dataset(box_arm_dataset).robot)
+    d, b = oracle.sdf(np.zeros((5, 3)) + 0.2, [0.0], return_bound=True)
+    assert np.all(b == 0)
+    # the checker with the bound is never less careful than its floor alone
+    pts = np.random.default_rng(3).uniform(-0.3, 0.3, (50, 3)) + [0, 0, 0.3]
+    qs = np.linspace(-1.4, 1.4, 15)[:, None]
+    with_bound = CollisionChecker(model, pts, margin_m="bound", bound_floor_m=0.01).in_collision(qs)
+    floor_only = CollisionChecker(model, pts, margin_m=0.01).in_collision(qs)
+    assert np.all(with_bound >= floor_only)

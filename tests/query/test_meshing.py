@@ -1,0 +1,111 @@
+"""Belief meshes: one coarse-to-fine mesher behind ``SelfModel.mesh`` and ``model_mesh``, whose
+faces wind outward (positive volume, normals pointing out of the body) for every preset's
+belief and for the oracle, and which the PLY export and the renders use."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from selfmodel.query.learned import LearnedSelfModel
+from selfmodel.query.meshing import mesh_from_sdf, model_mesh
+from selfmodel.train import PRESETS
+
+Q_BOX = np.array([0.4])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def outward_fraction(model, mesh: trimesh.Trimesh, q, eps_m: float) -> float:
+    """Share of the mesh's area whose face normal points from lower to higher SDF (out of the
+    body). Area-weighted: marching cubes makes zero-area faces where the SDF is exactly 0 at
+    grid nodes, and those have no normal."""
+    c, n, area = mesh.triangles_center, mesh.face_normals, mesh.area_faces
+    outside = model.sdf(c + eps_m * n, q)
+    inside = model.sdf(c - eps_m * n, q)
+    return float(area[outside > inside].sum() / area.sum())
+
+
+def test_sphere_faces_out():
+    centre, radius = torch.tensor([0.05, -0.02, 0.3]), 0.12
+
+    def sphere(p):
+        return (p - centre.to(p.dtype)).norm(dim=-1) - radius
+
+    for f in (1, 4):
+        m = mesh_from_sdf(sphere, (-0.45, -0.45, 0.0), (0.45, 0.45, 0.84), resolution=96, coarse_factor=f)
+        assert m.is_watertight
+        assert abs(m.volume - 4 / 3 * np.pi * radius**3) / (4 / 3 * np.pi * radius**3) < 0.01
+        radial = m.triangles_center - centre.numpy()
+        assert np.all(np.einsum("nd,nd->n", radial, m.face_normals) > 0)
+
+
+@pytest.fixture(scope="module")
+def box_models(box_arm_run, box_arm_dataset):
+    """Every preset's belief of the box arm (fast: trained; the others untrained, which is
+    enough to have a surface) and the oracle."""
+    from selfmodel.data import Dataset
+    from selfmodel.model.registry import build_model
+    from selfmodel.query.oracle import OracleSelfModel
+    from selfmodel.robots import load_robot
+
+    trained = LearnedSelfModel.load(box_arm_run)
+    ds = Dataset(box_arm_dataset)
+    models = {}
+    for preset in PRESETS:
+        if preset == trained.preset:
+            models[preset] = trained
+        else:
+            net = build_model(preset, ds.normalizer, None, seed=0)
+            models[preset] = LearnedSelfModel(net, ds.normalizer, ds.joint_names, preset)
+    robot = load_robot(ds.robot_spec)
+    models["oracle"] = OracleSelfModel(robot, disk_cache=False)
+    yield models
+    robot.close()
+
+
+@pytest.mark.parametrize("which", [*PRESETS, "oracle"])
+def test_every_belief_and_the_oracle_face_outward(box_models, which):
+    model = box_models[which]
+    resolution = 48
+    mesh = model.mesh(Q_BOX, resolution=resolution)
+    assert len(mesh.faces) > 100
+    assert mesh.is_watertight
+    assert mesh.volume > 0
+    h = float(np.max(model.bounds_m[1] - model.bounds_m[0])) / (resolution - 1)
+    # probed one grid step off the faces: a briefly trained belief wiggles by millimetres
+    assert outward_fraction(model, mesh, Q_BOX, h) > 0.95
+    inside_out = mesh.copy()
+    inside_out.invert()
+    assert inside_out.volume < 0 and outward_fraction(model, inside_out, Q_BOX, h) < 0.05
+
+
+def test_model_mesh_is_the_self_model_mesh(box_models):
+    model = box_models["fast"]
+    a = model_mesh(model, Q_BOX, resolution=40)
+    b = model.mesh(Q_BOX, resolution=40)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    dense = model.mesh(Q_BOX, resolution=40, coarse_factor=1)
+    assert abs(dense.volume - b.volume) / dense.volume < 0.01
+
+
+def test_exported_plys_and_renders_face_outward(box_arm_run, box_models, tmp_path, capsys):
+    from selfmodel.cli import main
+    from selfmodel.viz.render import belief_mesh
+
+    out = tmp_path / "interp"
+    assert main(["interpolate", "--run", str(box_arm_run), "--from=-0.5", "--to=0.5", "--steps", "2",
+                 "--resolution", "40", "--out", str(out)]) == 0
+    for ply in sorted(out.glob("step_*.ply")):
+        m = trimesh.load(ply, process=False)
+        assert m.is_watertight and m.volume > 0
+    assert belief_mesh(box_models["fast"], Q_BOX, 40).volume > 0
