@@ -157,9 +157,9 @@ def _recovery(run: Path, work: Path, quick: bool) -> list[dict]:
     from selfmodel.damage.experiment import collect_case
     from selfmodel.damage.recover import AdaptConfig, adapt, poses_for_train_count
     from selfmodel.data import Dataset
-    from selfmodel.train.checkpoint import read_run
+    from selfmodel.run import RunFolder
 
-    intact = Dataset(read_run(run)["dataset"]["path"])
+    intact = Dataset(RunFolder(run).read().dataset_folder())
     out = []
     cases = ["stuck:elbow:90"] if quick else ["stuck:elbow:90", "stick:0.15:0.01"]
     for case in cases:

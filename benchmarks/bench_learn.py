@@ -222,6 +222,18 @@ def _render_robot(name: str, r: dict) -> list[str]:
         f"| SDF error vs oracle, within 1 cm (mm) | {mm(f, 'sdf_mae_near')} | {mm(p, 'sdf_mae_near')} | oracle: 0 |",
         f"| SDF error vs oracle, 1-5 cm (mm) | {mm(f, 'sdf_mae_mid')} | {mm(p, 'sdf_mae_mid')} | oracle: 0 |",
         f"| Occupancy IoU | {f['iou']['mean']:.3f} | {p['iou']['mean']:.3f} | oracle: 1 |",
+        *([f"| Mean / p95 of |belief SDF| on the true surface above the floor (mm, no meshing) | "
+           f"{f['surface_abs_sdf']['mean'] * 1e3:.2f} / {f['surface_abs_sdf_p95']['mean'] * 1e3:.1f} | "
+           f"{p['surface_abs_sdf']['mean'] * 1e3:.2f} / {p['surface_abs_sdf_p95']['mean'] * 1e3:.1f} | oracle: 0 |",
+           f"| True surface > 5 mm from the belief | {f['surface_far_share']['mean'] * 100:.1f}% | "
+           f"{p['surface_far_share']['mean'] * 100:.1f}% | <= 2% wx200, <= 5% kuka (target) |",
+           f"| Unseen by the pose (> 1 cm from its cloud): share; |belief SDF| unseen / seen (mm) | "
+           f"{f['unseen_share']['mean'] * 100:.0f}%; {f['unseen_abs_sdf']['mean'] * 1e3:.1f} / {f['seen_abs_sdf']['mean'] * 1e3:.1f} | "
+           f"{p['unseen_abs_sdf']['mean'] * 1e3:.1f} / {p['seen_abs_sdf']['mean'] * 1e3:.1f} | kuka unseen <= 6 mm (target) |"]
+          if "surface_abs_sdf" in f else []),
+        *([f"| Error bound coverage, all (seen / unseen); mean bound (mm) | {f['bound_coverage']['mean'] * 100:.1f}% "
+           f"({f['bound_coverage_seen']['mean'] * 100:.1f}% / {f['bound_coverage_unseen']['mean'] * 100:.1f}%); "
+           f"{f['bound_mean']['mean'] * 1e3:.1f} | no bound | >= 95% (target) |"] if "bound_coverage" in f else []),
         f"| Belief mesh time per pose (s, 256^3-equivalent) | {f['mesh_seconds']['mean']:.2f} | {p['mesh_seconds']['mean']:.2f} | <= 1 s (target) |",
         f"| SDF queries per second (one pose, 200k uniform points) | {P['fast']['queries_per_s'] / 1e6:.2f} M | {P['paper']['queries_per_s'] / 1e6:.3f} M | >= 1 M for fast (target) |",
         f"| Parameters / weights file | {P['fast']['params']:,} / {P['fast']['weights_bytes'] / 1e6:.2f} MB | {P['paper']['params']:,} / {P['paper']['weights_bytes'] / 1e6:.2f} MB | paper: 1.1 MB; <= 1.1 MB (target) |",

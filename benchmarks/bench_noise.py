@@ -90,8 +90,9 @@ def _camera_report(run: Path, data: Path) -> dict | None:
         return None
     ds = Dataset(data)
     sim = Simulator(ds.robot, RigConfig.from_dict(ds.manifest["rig"]), ds.bounds_m, seed=int(ds.manifest["seed"]))
-    truth = simulated_errors(sim.T_nominal, sim.T_true)
-    return calibration_errors(rec["camera_calibration"], truth)
+    est = rec["camera_calibration"]
+    truth = simulated_errors(sim.T_nominal, sim.T_true, est[0]["pivot_m"])
+    return calibration_errors(est, truth)
 
 
 def run(quick: bool, work: Path) -> dict:
@@ -188,14 +189,16 @@ def render(r: dict) -> str:
             continue
         c = cams["cameras"]
         lines += [
-            f"Camera self-calibration ({n}): the simulated error of each camera (mean over cameras removed) against "
-            f"what remains after the learned correction; displacement at {cams['lever_m']} m from the camera.",
+            f"Camera self-calibration ({n}): each camera's simulated calibration error (its common part over the "
+            "cameras removed: it cannot be told from the robot standing elsewhere) against what is left of it after "
+            f"the learned correction: the displacement of the camera's points at the scene's centre, and at most "
+            f"within {cams['radius_m']} m of it, and the rotation.",
             "",
             "| camera | " + " | ".join(str(i) for i in range(len(c))) + " |",
             "|---|" + "---|" * len(c),
-            "| simulated rotation (deg) / left after correction | " + " | ".join(f"{x['true_rotation_deg']:.2f} / {x['rotation_error_deg']:.2f}" for x in c) + " |",
-            "| simulated translation (mm) / left | " + " | ".join(f"{x['true_translation_mm']:.1f} / {x['translation_error_mm']:.1f}" for x in c) + " |",
-            f"| shift at {cams['lever_m']} m (mm) / left | " + " | ".join(f"{x['true_shift_at_lever_mm']:.1f} / {x['shift_error_at_lever_mm']:.1f}" for x in c) + " |",
+            "| displacement at the centre (mm): simulated / left | " + " | ".join(f"{x['true_shift_mm']:.1f} / {x['shift_left_mm']:.1f}" for x in c) + " |",
+            f"| within {cams['radius_m']} m, at most (mm): simulated / left | " + " | ".join(f"{x['true_shift_max_mm']:.1f} / {x['shift_left_max_mm']:.1f}" for x in c) + " |",
+            "| rotation (deg): simulated / left | " + " | ".join(f"{x['true_rotation_deg']:.2f} / {x['rotation_left_deg']:.2f}" for x in c) + " |",
             "",
         ]
     return "\n".join(lines)

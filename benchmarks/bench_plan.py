@@ -26,7 +26,7 @@ def run(quick: bool, work: Path) -> dict:
 
     from selfmodel.errors import SelfModelError
     from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
-    from selfmodel.tasks.experiment import PAPER_SWEEP, load_subject, run_avoid, run_touch_any, run_touch_ee
+    from selfmodel.tasks.experiment import PAPER_SWEEP, load_subject, oracle_subject, run_avoid, run_touch_any, run_touch_ee
 
     torch.set_num_threads(1)
     n = 10 if quick else 100
@@ -37,7 +37,7 @@ def run(quick: bool, work: Path) -> dict:
         entry: dict = {}
         res["subjects"][name] = entry
         if name == "oracle":
-            run_dir = "oracle"
+            run_dir = None
         else:
             found = _find_run(work, name)
             if found is None:
@@ -52,7 +52,7 @@ def run(quick: bool, work: Path) -> dict:
                 entry["ee_head"] = {"head": train_ee_head(found, False, cfg), "scratch": train_ee_head(found, True, cfg)}
             except SelfModelError as e:
                 entry["ee_head"] = {"error": str(e)}
-        subject = load_subject(run_dir)
+        subject = oracle_subject() if run_dir is None else load_subject(run_dir)
         n_s = min(n, PAPER_TASKS) if name == "paper" else n
         entry["n"] = n_s
         for task, fn, kw in (

@@ -1,27 +1,48 @@
 """Plan with the error bound: avoid the paper's cube with ``margin_m="bound"`` (the model's own
 calibrated error bound plus a floor for the obstacle's point spacing) against the fixed 2 cm
 margin, on the same seeded tasks, executed densely in the true geometry (issue "Ready for a
-real arm", item 3). The models are the noise stage's fast runs (clean and noisy data), which
-carry their evidence and bound."""
+real arm", item 3). The model is the noise stage's fast run on noisy data, which carries its
+evidence and bound; the two margins run side by side, one core each."""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-RUNS = {"clean data": "noise-clean", "noisy data": "noise-noisy"}
+RUNS = {"noisy data": "noise-noisy"}
+MARGINS = {"fixed 2 cm": 0.02, "bound": "bound"}
 
 
-def run(quick: bool, work: Path) -> dict:
+def _one(run_dir: str, n: int, margin, out_file: str) -> None:
+    """One margin on all tasks, in its own process (one core)."""
+    import json
+
     import torch
 
-    from selfmodel.run import RunFolder
-    from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
     from selfmodel.tasks.experiment import load_subject, run_avoid
 
     torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    out = run_avoid(load_subject(run_dir), n, 0, rules=("min",), margin_m=margin)
+    r = out["rules"]["min"]
+    rows = r.pop("rows")
+    secs = sorted(x["seconds"] for x in rows)
+    r["median_seconds"] = secs[len(secs) // 2]
+    r["p95_seconds"] = secs[min(len(secs) - 1, int(0.95 * len(secs)))]
+    r["wall_s"] = time.perf_counter() - t0
+    Path(out_file).write_text(json.dumps(r))
+
+
+def run(quick: bool, work: Path) -> dict:
+    import json
+    import multiprocessing as mp
+
+    from selfmodel.run import RunFolder
+    from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
+
     n = 20 if quick else 1000
     res: dict = {"n": n, "seed": 0, "runs": {}}
+    ctx = mp.get_context("spawn")
     for label, folder in RUNS.items():
         run_dir = work / folder
         if not RunFolder(run_dir).exists():
@@ -29,20 +50,16 @@ def run(quick: bool, work: Path) -> dict:
             continue
         if not RunFolder(run_dir).ee_head.exists():
             train_ee_head(run_dir, False, EEHeadConfig(steps=3000))
-        subject = load_subject(run_dir)
-        entry = {"run": str(run_dir)}
-        for name, margin in (("fixed 2 cm", 0.02), ("bound", "bound")):
-            t0 = time.perf_counter()
-            print(f"[bench plan_bound] {label}, margin {name} ({n} tasks)", flush=True)
-            out = run_avoid(subject, n, 0, rules=("min",), margin_m=margin)
-            r = out["rules"]["min"]
-            rows = r.pop("rows")
-            secs = sorted(x["seconds"] for x in rows)
-            r["median_seconds"] = secs[len(secs) // 2]
-            r["p95_seconds"] = secs[min(len(secs) - 1, int(0.95 * len(secs)))]
-            r["wall_s"] = time.perf_counter() - t0
-            entry[name] = r
-        res["runs"][label] = entry
+        print(f"[bench plan_bound] {label}: {', '.join(MARGINS)} side by side ({n} tasks each)", flush=True)
+        files = {name: work / f"plan_bound-{folder}-{i}.json" for i, name in enumerate(MARGINS)}
+        procs = [ctx.Process(target=_one, args=(str(run_dir), n, m, str(files[name]))) for name, m in MARGINS.items()]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+            if p.exitcode != 0:
+                raise SystemExit(f"planning failed (exit {p.exitcode})")
+        res["runs"][label] = {"run": str(run_dir), **{name: json.loads(f.read_text()) for name, f in files.items()}}
     return res
 
 
@@ -58,7 +75,7 @@ def render(r: dict) -> str:
         if "skipped" in e:
             lines.append(f"| {label} | — | {e['skipped']} | | | |")
             continue
-        for name in ("fixed 2 cm", "bound"):
+        for name in MARGINS:
             x = e[name]
             md = x.get("min_distance") or {}
             lines.append(

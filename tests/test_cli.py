@@ -1,12 +1,14 @@
 """The command line: every subcommand's help, and bad input -> one line, non-zero, no traceback."""
 
+import dataclasses
 import json
+import typing
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from selfmodel.cli import main
+from selfmodel.cli import SUBCOMMANDS, _parse, main
 from selfmodel.robots.registry import ASSETS
 
 
@@ -21,12 +23,178 @@ def _fails_cleanly(capsys, argv, match):
     return err
 
 
-@pytest.mark.parametrize("cmd", ["robots", "collect", "info", "export-ply", "demo"])
+# ----------------------------------------------------------------------------------------
+# every subcommand, from the command table: its help, and its minimal arguments parsed
+# ----------------------------------------------------------------------------------------
+def _field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of a dataclass and of its bases (as tyro reads them)."""
+    import ast
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    for c in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):
+        body = ast.parse(textwrap.dedent(inspect.getsource(c))).body[0].body
+        for a, b in zip(body, body[1:]):
+            if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+                    and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+                docs[a.target.id] = b.value.value
+    return docs
+
+
+def _leaf_fields(cls):
+    """(field name, docstring, positional) of every option a subcommand's dataclass declares,
+    nested configs walked; fields tyro suppresses are left out."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    docs = _field_docs(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        extras = typing.get_args(hint)[1:] if typing.get_origin(hint) is typing.Annotated else ()
+        inner = typing.get_args(hint)[0] if extras else hint
+        if any("Suppress" in repr(e) for e in extras):
+            continue
+        if dataclasses.is_dataclass(inner):
+            yield from _leaf_fields(inner)
+        else:
+            yield f.name, docs.get(f.name, ""), any("Positional" in repr(e) for e in extras)
+
+
+def _squeeze(text: str) -> str:
+    """Help text without colour codes, box borders or whitespace: wrapping cannot split a match."""
+    import re
+
+    return "".join(re.sub(r"\x1b\[[0-9;]*m|[│╭╮╰╯─|]", " ", text).split())
+
+
+@pytest.mark.parametrize("cmd", list(SUBCOMMANDS))
 def test_every_subcommand_has_help(cmd, capsys):
+    """`selfmodel CMD --help` exits 0 and shows every option of CMD (nested configs too) with its docstring."""
+    import re
+
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])
     assert e.value.code == 0
-    assert "usage" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: selfmodel {cmd}")
+    squeezed = _squeeze(text)
+    fields = list(_leaf_fields(SUBCOMMANDS[cmd]))
+    assert fields
+    for name, doc, positional in fields:
+        if not positional:
+            flag = name.rstrip("_").replace("_", "-")
+            assert re.search(rf"(?:--|\.){re.escape(flag)}(?![\w-])", text), f"{cmd}: no --{flag} in its help"
+        first_words = " ".join(doc.split()[:5])
+        assert first_words and _squeeze(first_words) in squeezed, f"{cmd} --help does not show {name}: {first_words!r}"
+
+
+#: The least each subcommand needs to parse (paths need not exist: nothing runs).
+MINIMAL_ARGS = {
+    "robots": [],
+    "collect": ["--out", "d"],
+    "ingest": ["--format", "cloud", "--src", "s", "--out", "d"],
+    "plan-poses": ["--out", "p.csv", "--n", "5"],
+    "info": ["--data", "d"],
+    "export-ply": ["--data", "d", "--pose", "0", "--out", "p.ply"],
+    "train": ["--data", "d", "--out", "r"],
+    "eval": ["--run", "r"],
+    "interpolate": ["--run", "r", "--from=0,0", "--to=1,1"],
+    "demo": [],
+    "task": ["touch-any", "--oracle"],
+    "ee-head": ["--run", "r"],
+    "diagnose": ["--data", "d", "--oracle"],
+    "adapt": ["--run", "r", "--data", "d", "--out", "o"],
+    "damage-experiment": ["--run", "r"],
+    "view": ["--run", "r"],
+    "render": ["--run", "r"],
+    "figures": ["--run", "r"],
+    "report": ["--run", "r"],
+}
+
+
+def test_minimal_arguments_table_covers_every_subcommand():
+    assert set(MINIMAL_ARGS) == set(SUBCOMMANDS)
+
+
+@pytest.mark.parametrize("cmd", list(SUBCOMMANDS))
+def test_every_subcommand_parses_its_minimal_arguments(cmd, tmp_path, monkeypatch):
+    """Parsing alone (no execute) gives the subcommand's dataclass with its defaults, and touches no file."""
+    monkeypatch.chdir(tmp_path)
+    args = _parse([cmd, *MINIMAL_ARGS[cmd]])
+    assert type(args) is SUBCOMMANDS[cmd]
+    assert not any(tmp_path.iterdir())
+
+
+def test_train_flags_are_the_train_config_over_the_preset():
+    """--preset picks the defaults of every TrainConfig field (wherever it stands); flags override them."""
+    from selfmodel.train import PRESETS
+
+    assert _parse(["train", "--data", "d", "--out", "r"]).config == PRESETS["fast"]
+    paper = _parse(["train", "--data", "d", "--out", "r", "--preset", "paper"]).config
+    assert paper == PRESETS["paper"]
+    args = _parse(["train", "--lr", "1e-3", "--data", "d", "--out", "r", "--preset=paper", "--minutes", "2",
+                   "--samples.surface", "64", "--steps", "7"])
+    assert args.config == dataclasses.replace(PRESETS["paper"], lr=1e-3, minutes=2.0, steps=7,
+                                              samples=dataclasses.replace(PRESETS["paper"].samples, surface=64))
+    assert _parse(["train", "--data", "d", "--out", "r", "--preset", "fast", "--lr", "5e-5"]).config.poses_per_step == 8
+
+
+def test_train_flags_reach_the_run(box_arm_dataset, tmp_path, capsys):
+    """A nested TrainConfig flag given to `selfmodel train` is what the run trained with."""
+    out = tmp_path / "r"
+    assert main(["train", "--data", str(box_arm_dataset), "--out", str(out), "--steps", "2", "--lr", "0.001",
+                 "--samples.surface", "64", "--quiet"]) == 0
+    assert capsys.readouterr().out.startswith("trained fast for 2 steps")
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["train_config"]["lr"] == 0.001 and rec["train_config"]["samples"]["surface"] == 64
+    assert rec["train_config"]["poses_per_step"] == 8 and rec["status"]["step"] == 2
+
+
+def test_train_help_shows_the_presets_defaults(capsys):
+    from selfmodel.train import PRESETS
+
+    for preset in ("fast", "paper"):
+        with pytest.raises(SystemExit):
+            main(["train", "--preset", preset, "--help"])
+        squeezed = _squeeze(capsys.readouterr().out)
+        lr = PRESETS[preset].lr
+        assert _squeeze(f"--lr FLOAT Peak learning rate (Adam; cosine decay to 5% over the budget). (default: {lr})") in squeezed
+
+
+def test_nested_options_reach_their_configs():
+    """task nests TouchOptions and AvoidOptions, adapt AdaptConfig, ee-head EEHeadConfig, demo DemoConfig."""
+    from selfmodel.damage.recover import AdaptConfig
+    from selfmodel.demo import DemoConfig
+    from selfmodel.tasks.ee_head import EEHeadConfig
+
+    t = _parse(["task", "avoid", "--run", "r", "--starts", "8", "--tolerance-m", "0.01", "--margin-m", "0.03",
+                "--time-limit-s", "1.5", "--rule", "min", "--seed", "4", "--device", "cuda", "--quiet"])
+    assert (t.touch.starts, t.touch.tolerance_m, t.avoid.margin_m, t.avoid.time_limit_s, t.avoid.rules) == (
+        8, 0.01, 0.03, 1.5, ("min",))
+    assert (t.seed, t.device, t.quiet, t.oracle, t.run) == (4, "cuda", True, False, Path("r"))
+    a = _parse(["adapt", "--run", "r", "--data", "d", "--out", "o", "--epochs", "3", "--device", "cuda"])
+    assert a.config == AdaptConfig(epochs=3, device="cuda")
+    assert _parse(["ee-head", "--run", "r", "--steps", "9"]).config == EEHeadConfig(steps=9)
+    assert _parse(["demo", "--quick", "--out", "x"]).config == DemoConfig(quick=True, out=Path("x"))
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["task", "touch-any"], "give --run RUN (a trained self-model) or --oracle"),
+        (["task", "touch-any", "--run", "r", "--oracle"], "not both"),
+        (["task", "touch-any", "--oracle", "--n", "0"], "--n must be at least 1; got 0"),
+        (["task", "touch-any", "--oracle", "--starts", "0"], "touch option starts must be a positive integer"),
+        (["demo", "--minutes", "0"], "--minutes must be positive"),
+        (["demo", "--tasks", "0"], "--tasks must be at least 1"),
+        (["train", "--data", "d", "--out", "r", "--preset", "nosuch"], "invalid choice 'nosuch' for argument '--preset'"),
+        (["interpolate", "--run", "r", "--from=0", "--to=0", "--steps", "3"], "unrecognized or misplaced options: --steps"),
+        (["render", "--run", "r", "--joints=0"], "unrecognized options: --joints"),
+    ],
+)
+def test_bad_flags_are_one_line(argv, says, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    _fails_cleanly(capsys, argv, says)
+    assert not any(tmp_path.iterdir())
 
 
 def test_robots_list_and_show(capsys):
@@ -177,13 +345,13 @@ def test_nan_joints_are_refused_by_queries(box_arm_run):
 
 
 def test_joints_outside_the_limits_are_refused(box_arm_run, tmp_path, capsys):
-    """Review 5: interpolate accepted --to=9,9,9,9; render --joints / --to take the same check."""
+    """Review 5: interpolate accepted --to=9,9,9,9; render --q / --to take the same check."""
     out = tmp_path / "interp"
     msg = "joint turn = 2.0000 rad is outside its limits [-1.5000, 1.5000] rad"
-    _fails_cleanly(capsys, ["interpolate", "--run", str(box_arm_run), "--from=0", "--to=2", "--steps", "2",
+    _fails_cleanly(capsys, ["interpolate", "--run", str(box_arm_run), "--from=0", "--to=2", "--poses", "2",
                             "--out", str(out)], f"--to: {msg}")
-    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--joints=2", "--out", str(out)], f"--joints: {msg}")
-    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--joints=0", "--to=-2", "--out", str(out)],
+    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--q=2", "--out", str(out)], f"--q: {msg}")
+    _fails_cleanly(capsys, ["render", "--run", str(box_arm_run), "--q=0", "--to=-2", "--out", str(out)],
                    "--to: joint turn = -2.0000 rad is outside")
     assert not out.exists()
 

@@ -73,6 +73,7 @@ def test_a_relative_dataset_path_is_read_from_the_run_folder(box_arm_run, tmp_pa
     shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns("snapshots", "*.safetensors"))
     rec = json.loads((run / "run.json").read_text())
     rec["dataset"]["path"] = "../../data"
+    del rec["dataset"]["absolute_path"]  # else that one, which holds the dataset, is taken
     RunFolder(run).write(rec)
-    assert RunFolder(run).read().dataset_path == run / "../../data"
+    assert RunFolder(run).read().dataset_path == (tmp_path / "data").resolve()
     assert np.isclose(RunFolder(run).read().status.seconds, rec["status"]["seconds"])

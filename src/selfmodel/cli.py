@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -17,8 +16,12 @@ from .cli_damage import Adapt, DamageExperiment, Diagnose  # resilience subcomma
 from .cli_real import PlanPoses, RosbagOptions  # real-robot subcommands (imports nothing heavy)
 from .cli_tasks import EEHead, Task  # planning subcommands
 from .cli_viz import Figures, Render, Report, View  # seeing subcommands
+from .demo import DemoConfig, run_demo
 from .errors import SelfModelError
+from .query.learned import LearnedSelfModel
+from .query.meshing import write_interpolation
 from .run import RunFolder
+from .train import PRESETS, TrainConfig, train
 
 
 # ----------------------------------------------------------------------------------------
@@ -248,43 +251,33 @@ class ExportPly:
 
 @dataclass(frozen=True)
 class Train:
-    """Train a self-model sdf(x, q) from a dataset's joint angles and observed clouds."""
+    """Train a self-model sdf(x, q) from a dataset's joint angles and observed clouds. Every
+    setting of the training is a flag below; its default is the --preset's (this help shows
+    fast's; `selfmodel train --preset paper --help` shows paper's). Flags override the preset."""
 
     data: Path
     """Dataset folder."""
     out: Path
     """Run folder (weights, config, normalizer, split, metrics)."""
-    preset: Literal["fast", "paper"] = "fast"
-    """'fast' (ours, for CPUs) or 'paper' (the published network and loss)."""
-    minutes: float | None = None
-    """Training budget in minutes (default: the preset's, 15)."""
-    steps: int | None = None
-    """Stop after this many steps instead of a time budget (deterministic for a seed)."""
-    seed: int | None = None
-    """Seed (default 0)."""
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")] = PRESETS["fast"]
+    """How to train: the --preset's settings."""
     resume: bool = False
     """Continue a killed or finished run (up to the new budget)."""
     overwrite: bool = False
     """Replace an existing run at --out, with everything derived from its weights (EE heads,
     eval, tasks/, figures/)."""
-    device: str | None = None
-    """'cpu' (default) or 'cuda'."""
     quiet: bool = False
     """No progress bar."""
 
     def execute(self) -> None:
-        from .train import preset_config, train
-
-        if self.minutes is not None and not self.minutes > 0:
-            raise SelfModelError(f"--minutes must be positive; got {self.minutes}")
-        if self.steps is not None and self.steps < 1:
-            raise SelfModelError(f"--steps must be at least 1; got {self.steps}")
-        cfg = preset_config(self.preset, minutes=self.minutes, steps=self.steps, seed=self.seed, device=self.device)
+        cfg = self.config
+        if not cfg.minutes > 0:
+            raise SelfModelError(f"--minutes must be positive; got {cfg.minutes}")
+        if cfg.steps is not None and cfg.steps < 1:
+            raise SelfModelError(f"--steps must be at least 1; got {cfg.steps}")
         out = train(self.data, self.out, cfg, resume=self.resume, overwrite=self.overwrite, progress=not self.quiet)
-        from .train.checkpoint import read_run
-
-        st = read_run(out)["status"]
-        print(f"trained {self.preset} for {st['step']} steps ({st['seconds'] / 60:.1f} min) -> {out}")
+        st = RunFolder(out).read().status
+        print(f"trained {cfg.preset} for {st.step} steps ({st.seconds / 60:.1f} min) -> {out}")
 
 
 @dataclass(frozen=True)
@@ -295,13 +288,15 @@ class Eval:
     run: Path
     """Run folder."""
     data: Path | None = None
-    """Dataset (default: the one the run was trained on)."""
+    """The run's dataset, if it moved since training (default: where run.json says; it must be that dataset)."""
     split: Literal["test", "val", "train"] = "test"
     """Which poses."""
     poses: int | None = None
     """Only the first N poses of the split."""
     resolution: int = 256
     """Marching-cubes resolution along the longest side of the bounds."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the model computes."""
     quiet: bool = False
     """No progress bar."""
 
@@ -311,51 +306,42 @@ class Eval:
         if self.poses is not None and self.poses < 1:
             raise SelfModelError(f"--poses must be at least 1; got {self.poses}")
         res = evaluate(self.run, self.data, EvalConfig(split=self.split, poses=self.poses, resolution=self.resolution),
-                       progress=not self.quiet)
+                       progress=not self.quiet, device=self.device)
         print(markdown_table(res))
         print(f"wrote {RunFolder(self.run).eval_json} and {RunFolder(self.run).eval_md}")
 
 
 @dataclass(frozen=True)
 class Interpolate:
-    """Write belief meshes along a straight path in joint space."""
+    """Write belief meshes (PLY) at poses along a straight path in joint space."""
 
     run: Path
     """Run folder."""
     from_: Annotated[str, tyro.conf.arg(name="from")]
-    """Start joints, radians, comma-separated."""
+    """Start joint angles, radians, comma-separated (use --from=... for a leading minus)."""
     to: str
-    """End joints, radians, comma-separated."""
-    steps: int = 5
-    """Number of meshes (>= 2), both ends included."""
+    """End joint angles, radians, comma-separated."""
+    poses: int = 5
+    """Poses along the path (>= 2), both ends included; one mesh each."""
     out: Path = Path("interpolation")
     """Output folder for step_XX.ply."""
     resolution: int = 192
     """Marching-cubes resolution."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the model computes."""
+    quiet: bool = False
+    """No progress bar."""
 
     def execute(self) -> None:
-        import numpy as np
-
-        from .query.learned import LearnedSelfModel
-        from .query.meshing import model_mesh
-
-        model = LearnedSelfModel.load(self.run)
-        limits = (model.joint_names, model.normalizer.q_lower_rad, model.normalizer.q_upper_rad)
+        model = LearnedSelfModel.load(self.run).to(self.device)
+        limits = (model.joint_names, *model.joint_limits_rad)
         q0 = parse_joints(self.from_, model.dof, "--from", limits)
         q1 = parse_joints(self.to, model.dof, "--to", limits)
-        if self.steps < 2:
-            raise SelfModelError(f"--steps must be at least 2; got {self.steps}")
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise SelfModelError(f"cannot create {self.out}: {e.strerror or e}") from None
-        for k, a in enumerate(np.linspace(0.0, 1.0, self.steps)):
-            path = self.out / f"step_{k:02d}.ply"
-            if path.exists():
-                raise SelfModelError(f"output file exists: {path}")
-            mesh = model_mesh(model, (1 - a) * q0 + a * q1, self.resolution)
-            mesh.export(path)
-            print(f"wrote {path} ({len(mesh.faces)} triangles)")
+        if self.poses < 2:
+            raise SelfModelError(f"--poses must be at least 2; got {self.poses}")
+        for path, triangles in write_interpolation(model, q0, q1, self.out, self.poses, self.resolution,
+                                                   progress=not self.quiet):
+            print(f"wrote {path} ({triangles} triangles)")
 
 
 @dataclass(frozen=True)
@@ -365,129 +351,66 @@ class Demo:
     the three planning tasks, diagnose one damage case and recover from it by training on 50 new
     observations, and write report.html."""
 
-    out: Path = Path("runs/demo")
-    """Demo folder (reused: finished steps are not repeated)."""
-    poses: int = 1000
-    """Poses to collect."""
-    workers: int = 2
-    """Parallel worker processes for the collection."""
-    minutes: float = 5.0
-    """Training budget of the fast model, minutes."""
-    eval_poses: int = 5
-    """Test poses to evaluate."""
-    tasks: int = 10
-    """Planning tasks of each kind (the benchmark runs 100)."""
-    damage: str = "stuck:elbow:90"
-    """The damage case to diagnose ('stuck:JOINT:DEG' or 'stick:LENGTH:RADIUS')."""
-    recover: bool = True
-    """Recover from the damage: continue training on 50 new observations (about 1.5 min; off in --quick)."""
-    quick: bool = False
-    """A first look in under 3 minutes: 300 poses, 1 minute of training, 3 tasks of each kind, no
-    recovery step, lower accuracy (labelled so in the report)."""
+    config: Annotated[DemoConfig, tyro.conf.arg(name="")] = DemoConfig()
+    """The tour's settings."""
+    quiet: bool = False
+    """No progress bars (the narration stays)."""
 
     def execute(self) -> None:
-        from .cli_tasks import EEHead, Task
-        from .robots.damage import Damage
-        from .damage.diagnose import diagnose
-        from .damage.experiment import _slug, collect_case
-        from .damage.recover import AdaptConfig, adapt, poses_for_train_count
-        from .data.collect_job import collect_dataset, rig_for
-        from ._io import atomic_write_json
-        from .query.evaluate import EvalConfig, evaluate, markdown_table
-        from .query.learned import LearnedSelfModel
-        from .robots import load_robot
-        from .train import preset_config, train
-        from .train.checkpoint import read_run
-        from .viz.report import write_report
+        run_demo(self.config, progress=not self.quiet)
 
-        t_start = time.perf_counter()
 
-        def say(text: str) -> None:
-            el = int(time.perf_counter() - t_start)
-            print(f"{text}  [{el // 60}:{el % 60:02d} elapsed]", flush=True)
+#: Every subcommand: its name and the dataclass that parses its flags and runs it.
+SUBCOMMANDS: dict[str, type] = {
+    "robots": Robots,
+    "collect": Collect,
+    "ingest": Ingest,
+    "plan-poses": PlanPoses,
+    "info": Info,
+    "export-ply": ExportPly,
+    "train": Train,
+    "eval": Eval,
+    "interpolate": Interpolate,
+    "demo": Demo,
+    "task": Task,
+    "ee-head": EEHead,
+    "diagnose": Diagnose,
+    "adapt": Adapt,
+    "damage-experiment": DamageExperiment,
+    "view": View,
+    "render": Render,
+    "figures": Figures,
+    "report": Report,
+}
 
-        poses, minutes, n_tasks, n_eval = self.poses, self.minutes, self.tasks, self.eval_poses
-        if self.quick:
-            poses, minutes, n_tasks, n_eval = min(poses, 300), 1.0, 3, 2
-        robot = load_robot("wx200")
-        data = self.out / "data"
-        say(f"[demo 1/7] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
-        resume = (data / "dataset.json").exists()
-        ds = collect_dataset(data, robot, poses, rig=rig_for(robot), workers=self.workers, resume=resume)
-        print_summary(ds.summary())
-        ds.export_ply(0, self.out / "pose0.ply")
-        run = self.out / "run-fast"
-        cfg = preset_config("fast", minutes=minutes)
-        done = RunFolder(run).exists() and read_run(run)["status"].get("done")
-        if done:
-            say(f"[demo 2/7] reusing the trained model in {run}")
+
+def commands(train_preset: str = "fast"):
+    """The parser's union of :data:`SUBCOMMANDS`; ``train``'s settings default to those of the
+    preset ``train_preset``."""
+    entries = []
+    for name, cls in SUBCOMMANDS.items():
+        if cls is Train:
+            default = Train(data=tyro.MISSING, out=tyro.MISSING, config=PRESETS[train_preset])
+            entries.append(Annotated[cls, tyro.conf.subcommand(name, default=default)])
         else:
-            say(f"[demo 2/7] training the fast self-model for {minutes:g} min (joint angles + clouds only)")
-            train(data, run, cfg, resume=RunFolder(run).exists())
-        say(f"[demo 3/7] evaluating on {n_eval} test poses (belief meshes vs the true robot and the baselines)")
-        res = evaluate(run, data, EvalConfig(poses=n_eval))
-        print(markdown_table(res))
-        say("[demo 4/7] training the end-effector head on the frozen kinematic branch, and the from-scratch baseline")
-        if not RunFolder(run).ee_head.exists():
-            EEHead(run=run).execute()
-        if not RunFolder(run).ee_scratch.exists():
-            EEHead(run=run, scratch=True).execute()
-        say(f"[demo 5/7] the three planning tasks through the self-model, {n_tasks} each, scored in the true geometry")
-        for kind in ("touch-any", "touch-ee", "avoid"):
-            try:
-                Task(kind=kind, run=str(run), n=n_tasks, overwrite=True).execute()
-            except SelfModelError as e:  # the tour goes on; the report lists what is missing
-                print(f"[demo] {kind} not run: {e}")
-        say(f"[demo 6/7] damage: the robot is changed ({self.damage}); the self-model notices and says what changed")
-        dmg = Damage.parse(self.damage)
-        obs = self.out / f"observed-{_slug(self.damage)}"
-        collect_case(ds, dmg, obs, 5, seed=1)
-        model = LearnedSelfModel.load(run)
-        diag, record = diagnose(model, obs, data, poses=5)
-        print(diag.text())
-        RunFolder(run).damage.mkdir(exist_ok=True)
-        atomic_write_json(RunFolder(run).damage / "diagnosis.json", {**record, "quick": self.quick})
-        if self.recover and not self.quick:
-            adapted = RunFolder(run).damage / "adapted"
-            if RunFolder(adapted).adapt.exists():
-                say(f"[demo 7/7] reusing the recovered model in {adapted}")
-            else:
-                say("[demo 7/7] recovery: continued training on 50 new observations of the changed robot")
-                new = collect_case(ds, dmg, self.out / f"observed-{_slug(self.damage)}-50", poses_for_train_count(50, 1000), seed=1000,
-                                  workers=self.workers)
-                res_a = adapt(run, new.path, adapted, AdaptConfig(epochs=100, report_every=25, eval_poses=3, resolution=96),
-                              eval_data=obs, overwrite=adapted.exists(), progress=True)
-                print(f"belief error on the changed robot: {res_a['before_m'] * 1e3:.1f} mm before, "
-                      f"{res_a['after_m'] * 1e3:.1f} mm after ({res_a['train_seconds']:.0f} s of training)")
-        else:
-            say("[demo 7/7] recovery skipped" + (" (--quick)" if self.quick else ""))
-        report = write_report(self.out)
-        label = " (quick: lower accuracy than the full demo)" if self.quick else ""
-        say(f"[demo] done{label}: report {report.resolve()}")
-        print(f"[demo] dataset {data}, run {run} (eval.json, eval.md, tasks/), pose 0 cloud {self.out / 'pose0.ply'}")
+            entries.append(Annotated[cls, tyro.conf.subcommand(name)])
+    return Union[tuple(entries)]
 
 
-COMMANDS = Union[
-    Annotated[Robots, tyro.conf.subcommand("robots")],
-    Annotated[Collect, tyro.conf.subcommand("collect")],
-    Annotated[Ingest, tyro.conf.subcommand("ingest")],
-    Annotated[PlanPoses, tyro.conf.subcommand("plan-poses")],
-    Annotated[Info, tyro.conf.subcommand("info")],
-    Annotated[ExportPly, tyro.conf.subcommand("export-ply")],
-    Annotated[Train, tyro.conf.subcommand("train")],
-    Annotated[Eval, tyro.conf.subcommand("eval")],
-    Annotated[Interpolate, tyro.conf.subcommand("interpolate")],
-    Annotated[Demo, tyro.conf.subcommand("demo")],
-    Annotated[Task, tyro.conf.subcommand("task")],
-    Annotated[EEHead, tyro.conf.subcommand("ee-head")],
-    Annotated[Diagnose, tyro.conf.subcommand("diagnose")],
-    Annotated[Adapt, tyro.conf.subcommand("adapt")],
-    Annotated[DamageExperiment, tyro.conf.subcommand("damage-experiment")],
-    Annotated[View, tyro.conf.subcommand("view")],
-    Annotated[Render, tyro.conf.subcommand("render")],
-    Annotated[Figures, tyro.conf.subcommand("figures")],
-    Annotated[Report, tyro.conf.subcommand("report")],
-]
+COMMANDS = commands()
+
+
+def _train_preset(argv: list[str]) -> str:
+    """The preset `selfmodel train ... --preset NAME` names (the last one given), else 'fast';
+    an unknown name is left to the parser to refuse."""
+    name = "fast"
+    if argv[:1] == ["train"]:
+        for i, a in enumerate(argv):
+            if a == "--preset" and i + 1 < len(argv):
+                name = argv[i + 1]
+            elif a.startswith("--preset="):
+                name = a.split("=", 1)[1]
+    return name if name in PRESETS else "fast"
 
 
 def _parse(argv: list[str] | None):
@@ -498,14 +421,15 @@ def _parse(argv: list[str] | None):
     import io
 
     buf = io.StringIO()
+    given = list(sys.argv[1:] if argv is None else argv)
     try:
         with contextlib.redirect_stderr(buf):
-            args = tyro.cli(COMMANDS, args=argv, prog="selfmodel", description="Full-body visual self-models of robots.")
+            args = tyro.cli(commands(_train_preset(given)), args=given, prog="selfmodel",
+                            description="Full-body visual self-models of robots.")
     except SystemExit as e:
         if e.code in (0, None):
             sys.stderr.write(buf.getvalue())
             raise
-        given = list(sys.argv[1:] if argv is None else argv)
         raise SelfModelError(_one_line_parse_error(buf.getvalue(), given)) from None
     sys.stderr.write(buf.getvalue())
     return args
@@ -517,7 +441,6 @@ def _one_line_parse_error(box: str, argv: list[str]) -> str:
     UTF-8 borders (the title in the top border) or, depending on the terminal, without
     borders (the title on a line of its own above a rule of dashes); both are read."""
     import re
-    import typing
 
     title, items = "", []  # items: None for a rule, else a content line with its indentation
     for line in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines():
@@ -551,8 +474,7 @@ def _one_line_parse_error(box: str, argv: list[str]) -> str:
     if title and message.startswith("Expected"):  # e.g. "Missing subcommand": "Expected one of {...}"
         message = f"{title}: {message}"
     message = message[:1].lower() + message[1:]
-    names = {getattr(m, "name", None) for a in typing.get_args(COMMANDS) for m in typing.get_args(a)[1:]}
-    sub = argv[0] if argv and argv[0] in names else None
+    sub = argv[0] if argv and argv[0] in SUBCOMMANDS else None
     see = f"selfmodel {sub} --help" if sub else "selfmodel --help"
     return f"{' '.join(message.split()) or 'invalid arguments'} (see {see})"
 

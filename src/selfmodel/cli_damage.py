@@ -12,6 +12,7 @@ from typing import Annotated
 import tyro
 
 from .damage.experiment import ExperimentConfig
+from .damage.recover import AdaptConfig
 from .errors import SelfModelError
 from .run import RunFolder, RunRecord
 
@@ -46,6 +47,10 @@ class Diagnose:
     """Print JSON instead of text."""
     out: Path | None = None
     """Also write the JSON record to this file."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the self-model computes."""
+    quiet: bool = False
+    """No progress bar."""
 
     def execute(self) -> None:
         import torch
@@ -55,7 +60,8 @@ class Diagnose:
 
         torch.set_num_threads(1)  # small batches: one thread is fastest, and leaves the other cores alone
         model, intact = _model_and_reference(self.run, self.intact, self.oracle)
-        dg, rec = diagnose(model, Dataset(self.data), intact, poses=self.poses, always_identify=self.always_identify)
+        dg, rec = diagnose(model.to(self.device), Dataset(self.data), intact, poses=self.poses,
+                           always_identify=self.always_identify, progress=not self.quiet and not self.json)
         _write_json(self.out, rec)
         if self.json:
             print(json.dumps(rec, indent=2))
@@ -105,22 +111,10 @@ class Adapt:
     """Dataset of new observations (its training split is trained on; the paper used 50)."""
     out: Path
     """The new run folder."""
-    epochs: int = 100
-    """Epochs over the new observations (the paper: 100)."""
-    report_every: int = 10
-    """Epochs between measurements of the belief (the paper: 10)."""
     eval_data: Path | None = None
     """Dataset whose held-out poses measure the belief (default: --data's val and test poses)."""
-    eval_poses: int = 5
-    """Poses measured at each report."""
-    resolution: int = 128
-    """Marching-cubes resolution of the belief meshes."""
-    lr: float | None = None
-    """Peak learning rate (default: the original run's)."""
-    threads: int = 1
-    """torch CPU threads."""
-    seed: int = 0
-    """Seed of the batches and the samples."""
+    config: Annotated[AdaptConfig, tyro.conf.OmitArgPrefixes] = AdaptConfig()
+    """How to fine-tune and how to measure it (flags without a prefix)."""
     overwrite: bool = False
     """Replace an existing run at --out (never the original)."""
     json: bool = False
@@ -129,10 +123,9 @@ class Adapt:
     """No progress bars."""
 
     def execute(self) -> None:
-        from .damage.recover import AdaptConfig, adapt, text
+        from .damage.recover import adapt, text
 
-        cfg = AdaptConfig(epochs=self.epochs, report_every=self.report_every, eval_poses=self.eval_poses,
-                          resolution=self.resolution, lr=self.lr, threads=self.threads, seed=self.seed)
+        cfg = self.config
         log = None if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
         res = adapt(self.run, self.data, self.out, cfg, eval_data=self.eval_data, overwrite=self.overwrite,
                     progress=not self.quiet and not self.json, log=log)
@@ -153,6 +146,8 @@ class DamageExperiment:
     """Run folder of the intact self-model (its dataset gives the robot, rig and intact reference)."""
     out: Path | None = None
     """Output folder (default: RUN-damage next to the run); finished collections are reused."""
+    data: Path | None = None
+    """The run's dataset, if it moved since training (default: where run.json says; it must be that dataset)."""
     experiment: Annotated[ExperimentConfig, tyro.conf.OmitArgPrefixes] = ExperimentConfig()
     """The cases, observation counts and adaptation settings (flags without a prefix)."""
     json: bool = False
@@ -166,7 +161,7 @@ class DamageExperiment:
         out = self.out or RunFolder(self.run).damage
         cfg = self.experiment
         log = (lambda s: None) if self.json or self.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-        res = run_experiment(self.run, out, cfg, progress=not self.quiet and not self.json, log=log)
+        res = run_experiment(self.run, out, cfg, progress=not self.quiet and not self.json, log=log, data=self.data)
         if self.json:
             print(json.dumps(res, indent=2))
         else:

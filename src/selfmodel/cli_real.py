@@ -32,7 +32,7 @@ class PlanPoses:
     """Seed of the poses."""
     bounds: tuple[float, float, float, float, float, float] | None = None
     """Scene bounds, world metres: XMIN YMIN ZMIN XMAX YMAX ZMAX (default: the robot's); the whole body stays inside."""
-    check_step: float = 0.05
+    check_step_rad: float = 0.05
     """Largest joint step (rad) when checking the straight joint-space moves between consecutive poses; 0 skips the check."""
     overwrite: bool = False
     """Replace an existing file at --out."""
@@ -43,8 +43,8 @@ class PlanPoses:
 
         if self.n < 1:
             raise SelfModelError(f"--n must be at least 1; got {self.n}")
-        if self.check_step < 0:
-            raise SelfModelError(f"--check-step must be >= 0 (0 skips the check); got {self.check_step}")
+        if self.check_step_rad < 0:
+            raise SelfModelError(f"--check-step-rad must be >= 0 (0 skips the check); got {self.check_step_rad}")
         if self.out.is_dir():
             raise SelfModelError(f"--out is a folder: {self.out}")
         if self.out.exists() and not self.overwrite:  # before minutes of planning
@@ -55,7 +55,7 @@ class PlanPoses:
         bounds = None
         if self.bounds is not None:
             bounds = (self.bounds[:3], self.bounds[3:])
-        plan = plan_poses(robot, self.n, seed=self.seed, bounds_m=bounds, check_step_rad=self.check_step or None)
+        plan = plan_poses(robot, self.n, seed=self.seed, bounds_m=bounds, check_step_rad=self.check_step_rad or None)
         write_poses_csv(self.out, plan, overwrite=self.overwrite)
         moves = max(plan.n - 1, 1)
         print(f"wrote {self.out}: {plan.n} poses of {robot.name} ({', '.join(plan.joint_names)}), radians")
@@ -63,14 +63,14 @@ class PlanPoses:
               f"after nearest neighbour -> {plan.travel_rad:.1f} after 2-opt ({plan.two_opt_passes} passes"
               f"{'' if plan.two_opt_converged else ', budget spent'}); {plan.travel_rad / moves:.3f} rad a move on average")
         if not plan.moves_checked:
-            print("moves          not checked (--check-step 0)")
+            print("moves          not checked (--check-step-rad 0)")
         elif plan.blocked_moves:
             shown = ", ".join(f"{i}->{i + 1}" for i in plan.blocked_moves[:8])
             more = "" if len(plan.blocked_moves) <= 8 else f" and {len(plan.blocked_moves) - 8} more"
             print(f"moves          {len(plan.blocked_moves)} of {plan.n - 1} straight joint-space moves pass an invalid "
                   f"configuration (rows {shown}{more}, counting the first pose as 0): let a motion planner make those")
         else:
-            print(f"moves          all {plan.n - 1} straight joint-space moves stay valid (checked every {self.check_step:g} rad)")
+            print(f"moves          all {plan.n - 1} straight joint-space moves stay valid (checked every {self.check_step_rad:g} rad)")
 
 
 @dataclass(frozen=True)

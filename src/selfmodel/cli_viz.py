@@ -56,8 +56,12 @@ class View:
     """Resolution of the first mesh after a slider moves (about a second on 2 cores)."""
     oracle: bool = False
     """Show the exact SDF of the run's robot instead of the learned model (the upper bound)."""
+    data: Path | None = None
+    """The run's dataset, if it moved since training (default: where run.json says; it must be that dataset)."""
     seconds: float | None = None
     """Stop after this many seconds (default: run until Ctrl-C)."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the self-model computes the belief meshes."""
 
     def execute(self) -> None:
         import time
@@ -69,7 +73,8 @@ class View:
             if v < 8:
                 raise SelfModelError(f"{name} must be at least 8; got {v}")
         viewer = serve_run(self.run, host=host, port=self.port, allow_remote=self.host is not None,
-                           resolution=self.resolution, preview_resolution=self.preview_resolution, oracle=self.oracle)
+                           resolution=self.resolution, preview_resolution=self.preview_resolution, oracle=self.oracle,
+                           data=self.data, device=self.device)
         try:
             if not _is_loopback(host):
                 print(f"selfmodel: warning: the viewer listens on {host}, not only on this machine: anyone who can "
@@ -97,12 +102,12 @@ class Render:
     """Output folder (default RUN/renders)."""
     pose: int | None = None
     """Dataset pose whose joints to render (default: the first test pose)."""
-    joints: str | None = None
-    """Joint angles instead of --pose, radians, comma-separated (use --joints=... for a leading minus)."""
+    q: str | None = None
+    """Joint angles instead of --pose, radians, comma-separated (use --q=... for a leading minus)."""
     to: str | None = None
-    """End joints of an interpolation strip from the pose, radians, comma-separated."""
-    steps: int = 5
-    """Columns of the interpolation strip."""
+    """End joint angles of an interpolation strip from the pose, radians, comma-separated."""
+    columns: int = 5
+    """Poses along the interpolation strip (>= 2), both ends included: its columns."""
     views: tuple[str, ...] = ("front", "iso")
     """Viewpoints: front, side, back, top, iso, iso2."""
     size: tuple[int, int] = (320, 240)
@@ -111,8 +116,14 @@ class Render:
     """Marching-cubes resolution of the belief mesh."""
     oracle: bool = False
     """Render the exact SDF of the robot instead of the learned model."""
+    data: Path | None = None
+    """The run's dataset, if it moved since training (default: where run.json says; it must be that dataset)."""
     overwrite: bool = False
     """Replace existing PNG files."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the self-model computes."""
+    quiet: bool = False
+    """No progress bar."""
 
     def execute(self) -> None:
         import time
@@ -127,12 +138,12 @@ class Render:
         if self.resolution < 8:
             raise SelfModelError(f"--resolution must be at least 8; got {self.resolution}")
         R._views(self.views)  # an unknown view name is an error before any work
-        model, robot, ds = open_run(self.run, dataset_required=self.joints is None)
-        if self.joints is not None and self.pose is not None:
-            raise SelfModelError("give --pose or --joints, not both")
+        model, robot, ds = open_run(self.run, dataset_required=self.q is None, data=self.data)
+        if self.q is not None and self.pose is not None:
+            raise SelfModelError("give --pose or --q, not both")
         limits = (robot.joint_names, robot.q_lower_rad, robot.q_upper_rad)
-        if self.joints is not None:
-            q = parse_joints(self.joints, model.dof, "--joints", limits)
+        if self.q is not None:
+            q = parse_joints(self.q, model.dof, "--q", limits)
             what = "joints"
         else:
             idx = self.pose
@@ -147,10 +158,11 @@ class Render:
             from .query.oracle import OracleSelfModel
 
             model = OracleSelfModel(robot)
+        model.to(self.device)
         q1 = None
         if self.to:
-            if self.steps < 2:
-                raise SelfModelError(f"--steps must be at least 2; got {self.steps}")
+            if self.columns < 2:
+                raise SelfModelError(f"--columns must be at least 2; got {self.columns}")
             q1 = parse_joints(self.to, model.dof, "--to", limits)
         from .run import RunFolder
 
@@ -165,8 +177,8 @@ class Render:
             raise SelfModelError(f"output file exists: {path} (use --overwrite to replace it)")
         t0 = time.perf_counter()
         if q1 is not None:
-            img = R.render_interpolation(model, robot, q, q1, self.steps, self.views[0] if self.views else "iso",
-                                         self.size, self.resolution)
+            img = R.render_interpolation(model, robot, q, q1, self.columns, self.views[0] if self.views else "iso",
+                                         self.size, self.resolution, progress=not self.quiet)
         else:
             img = R.render_belief_vs_true(model, robot, np.asarray(q), self.views, self.size, self.resolution)
         R.save_png(path, img)
@@ -213,12 +225,19 @@ class Report:
     """Skip the belief renders (faster)."""
     resolution: int = 96
     """Marching-cubes resolution of the rendered belief meshes."""
+    data: Path | None = None
+    """With a single run: its dataset, if it moved since training (it must be that dataset)."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the self-models compute the rendered beliefs."""
+    quiet: bool = False
+    """No progress bar."""
 
     def execute(self) -> None:
         from .viz.report import write_report
 
         _check_run_records(self.run)
-        path = write_report(self.run, renders=not self.no_renders, resolution=self.resolution)
+        path = write_report(self.run, renders=not self.no_renders, resolution=self.resolution, data=self.data,
+                            device=self.device, progress=not self.quiet)
         print(f"wrote {path}")
 
 

@@ -3,7 +3,8 @@
 
     RUN/
       run.json                 the record: preset, model and training configs, normalizer, robot,
-                               dataset path and fingerprint, split, status (step, seconds, done)
+                               dataset path (relative to the run folder, and the absolute one it
+                               had) and fingerprint, split, status (step, seconds, done)
       weights.safetensors      model weights (the latest checkpoint)
       checkpoint.safetensors   weights, optimizer moments, step and seconds: the resume point
                                (and the learned camera corrections, under calib.)
@@ -20,8 +21,10 @@
       report.html              ``selfmodel report``
       renders/                 ``selfmodel render``
       adapt.json               in a run made by ``selfmodel adapt``: its recovery curve
-    RUN-damage/                beside the run: ``selfmodel damage-experiment``, the demo's
-                               diagnosis and recovered run
+      skipped.json             {stage: reason} of the stages that were refused or skipped
+                               (the demo notes them; the report lists them)
+    RUN-damage/                beside the run: ``selfmodel damage-experiment`` (experiment.json),
+                               the demo's diagnosis (diagnosis.json) and recovered run (*/adapt.json)
 
 This module names the files and reads and writes the record; the stages write their own
 files (atomically, :mod:`selfmodel._io`). Opening a run's model, robot and dataset is
@@ -30,8 +33,10 @@ files (atomically, :mod:`selfmodel._io`). Opening a run's model, robot and datas
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -46,6 +51,8 @@ RUN_VERSION = 1
 #: Fields every run.json holds.
 REQUIRED_FIELDS = ("preset", "model_config", "normalizer", "robot", "split", "status")
 SPLITS = ("train", "val", "test")
+#: The stages that run on a trained run, in the demo's order (the keys of ``skipped.json``).
+STAGES = ("eval", "ee-head", "ee-scratch", "touch-any", "touch-ee", "avoid", "diagnosis", "recovery")
 
 
 @dataclass(frozen=True)
@@ -71,7 +78,10 @@ class RunFolder:
     REPORT: ClassVar[str] = "report.html"
     RENDERS: ClassVar[str] = "renders"
     ADAPT: ClassVar[str] = "adapt.json"
+    SKIPPED: ClassVar[str] = "skipped.json"
     DAMAGE_SUFFIX: ClassVar[str] = "-damage"
+    DAMAGE_EXPERIMENT: ClassVar[str] = "experiment.json"
+    DAMAGE_DIAGNOSIS: ClassVar[str] = "diagnosis.json"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", Path(self.path))
@@ -154,12 +164,64 @@ class RunFolder:
         """The sibling folder ``RUN-damage`` (damage experiments, the demo's diagnosis)."""
         return self.path.parent / f"{self.path.name}{self.DAMAGE_SUFFIX}"
 
+    @property
+    def damage_experiment(self) -> Path:
+        """``RUN-damage/experiment.json``: the record of ``selfmodel damage-experiment``."""
+        return self.damage / self.DAMAGE_EXPERIMENT
+
+    @property
+    def damage_diagnosis(self) -> Path:
+        """``RUN-damage/diagnosis.json``: the demo's diagnosis of one damage case."""
+        return self.damage / self.DAMAGE_DIAGNOSIS
+
+    def adapted_runs(self) -> list[Path]:
+        """Runs adapted from this one to a changed robot: ``RUN-damage/*/`` holding ``adapt.json``
+        (the demo's recovered run)."""
+        d = self.damage
+        return sorted(p.parent for p in d.glob(f"*/{self.ADAPT}")) if d.is_dir() else []
+
+    # ----- stages that were refused or skipped -------------------------------------------------
+    @property
+    def skipped(self) -> Path:
+        """``skipped.json``: {stage: reason} of the stages on this run that were refused or
+        skipped (keys of :data:`STAGES`), for the report."""
+        return self.path / self.SKIPPED
+
+    def read_skipped(self) -> dict[str, str]:
+        """The refused or skipped stages and why ({} when none was noted)."""
+        if not self.skipped.exists():
+            return {}
+        try:
+            d = json.loads(self.skipped.read_text())
+        except (OSError, ValueError) as e:
+            raise SelfModelError(f"{self.skipped} is unreadable: {e}") from None
+        if not isinstance(d, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in d.items()):
+            raise SelfModelError(f"{self.skipped} is malformed: expected an object of stage: reason")
+        return d
+
+    def note_skipped(self, stage: str, reason: str | None) -> None:
+        """Note that ``stage`` (one of :data:`STAGES`) was refused or skipped and why; ``reason``
+        None: it ran, the note is removed."""
+        if stage not in STAGES:
+            raise SelfModelError(f"unknown stage {stage!r}; stages: {', '.join(STAGES)}")
+        try:
+            d = self.read_skipped()
+        except SelfModelError:
+            d = {}
+        if reason is None:
+            if stage not in d:
+                return
+            d.pop(stage)
+        else:
+            d[stage] = str(reason)
+        atomic_write_json(self.skipped, d)
+
     def owned(self) -> tuple[tuple[Path, ...], tuple[Path, ...]]:
         """(files, folders) of the run and of everything derived from its weights (EE heads,
         evaluations, task results, figures, the report): what ``train --overwrite`` removes.
         Files a user put into the folder are not among them."""
         files = (self.record, self.weights, self.checkpoint, self.evidence, self.metrics, self.eval_json, self.eval_md,
-                 self.ee_head, self.ee_report, self.ee_scratch, self.report)
+                 self.ee_head, self.ee_report, self.ee_scratch, self.report, self.skipped)
         return files, (self.snapshots, self.tasks, self.figures)
 
     # ----- the record ----------------------------------------------------------------------------
@@ -178,6 +240,18 @@ class RunFolder:
     def write(self, record: dict) -> None:
         """Replace ``run.json`` atomically."""
         atomic_write_json(self.record, record)
+
+    def dataset_location(self, dataset_dir: str | Path) -> dict:
+        """Where the record keeps its dataset: ``path`` relative to this run folder (so a run
+        and its dataset moved together, or with the same relative layout, still find each other;
+        absolute when no relative path exists, e.g. another drive) and ``absolute_path``, where
+        it was (the fallback when only the run folder moved). See :attr:`RunRecord.dataset_path`."""
+        absolute = Path(dataset_dir).resolve()
+        try:
+            path = Path(os.path.relpath(absolute, self.path.resolve())).as_posix()
+        except ValueError:
+            path = str(absolute)
+        return {"path": path, "absolute_path": str(absolute)}
 
     def append_metrics(self, row: dict) -> None:
         """Append one row to ``metrics.jsonl``."""
@@ -224,7 +298,11 @@ class RunRecord:
     status: RunStatus
     """Training progress."""
     dataset_path: Path | None
-    """The dataset it was trained on (None: the record names none)."""
+    """Where the dataset it was trained on is (None: the record names none): the stored path
+    taken relative to the run folder, else the stored ``absolute_path`` (records before
+    relative paths hold only an absolute ``path``); of those that hold a dataset, the one whose
+    ``dataset.json`` is the fingerprinted one, else the first. When neither holds one: the
+    first, for the message; :meth:`dataset_folder` says it is missing."""
     raw: dict = field(repr=False)
     """The record as stored (train_config, dataset fingerprint, chain_init, ...)."""
 
@@ -267,12 +345,10 @@ class RunRecord:
         if status.step < 0 or not math.isfinite(status.seconds):
             raise bad("status step and seconds must be non-negative numbers")
         ds = rec.get("dataset")
-        if ds is not None and not (isinstance(ds, dict) and isinstance(ds.get("path", ""), str)):
+        if ds is not None and not (isinstance(ds, dict) and all(isinstance(ds.get(k, ""), str)
+                                                                for k in ("path", "absolute_path", "manifest_sha256"))):
             raise bad("dataset must be an object with a path")
-        path = ds.get("path") if ds else None
-        dataset_path = None
-        if path:
-            dataset_path = Path(path) if Path(path).is_absolute() else folder / path
+        dataset_path = _locate_dataset(folder, ds) if ds else None
         return cls(folder=folder, preset=preset, model_config=rec["model_config"], normalizer=norm, robot=robot,
                    joint_names=tuple(names), split=typed_split, status=status, dataset_path=dataset_path, raw=rec)
 
@@ -285,5 +361,53 @@ class RunRecord:
         """A field of the stored record this class does not type (``chain_init``, ``init_from``, ...)."""
         return self.raw.get(key, default)
 
+    def dataset_folder(self, data: str | Path | None = None) -> Path:
+        """The folder of the dataset the run was trained on: :attr:`dataset_path`, or ``data``
+        (``--data``: the same dataset moved elsewhere). ``data`` must be that dataset: its
+        ``dataset.json`` must have the sha256 the record fingerprinted at training (a dataset
+        extended since then counts as another). Every problem is one SelfModelError line."""
+        if data is None:
+            if self.dataset_path is None:
+                raise SelfModelError(f"the run {self.folder} does not name its dataset; pass --data DIR")
+            if not (self.dataset_path / "dataset.json").is_file():
+                raise SelfModelError(f"the dataset of run {self.folder} is not at {self.dataset_path} (moved or "
+                                     "deleted?); pass --data DIR to say where it is now")
+            return self.dataset_path
+        data = Path(data)
+        if not (data / "dataset.json").is_file():
+            raise SelfModelError(f"no dataset at {data} (no {data / 'dataset.json'})")
+        ds = self.raw.get("dataset") or {}
+        want = ds.get("manifest_sha256")
+        if want and _manifest_sha256(data) != want:
+            trained = ", ".join(str(x) for x in (ds.get("robot"), ds.get("poses") and f"{ds['poses']} poses") if x)
+            raise SelfModelError(f"{data} is not the dataset the run {self.folder} was trained on"
+                                 f"{f' ({trained})' if trained else ''}: its dataset.json differs from the one "
+                                 "fingerprinted in run.json")
+        return data
 
-__all__ = ["REQUIRED_FIELDS", "RUN_FORMAT", "RUN_VERSION", "RunFolder", "RunRecord", "RunStatus"]
+
+def _manifest_sha256(dataset_dir: Path) -> str | None:
+    """sha256 of a dataset's ``dataset.json`` (None when it cannot be read)."""
+    try:
+        return hashlib.sha256((Path(dataset_dir) / "dataset.json").read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _locate_dataset(folder: Path, entry: dict) -> Path | None:
+    """:attr:`RunRecord.dataset_path` of a record's ``dataset`` entry (see there)."""
+    places = []
+    for p in (entry.get("path"), entry.get("absolute_path")):
+        if p:
+            place = Path(p) if Path(p).is_absolute() else Path(os.path.normpath(folder.resolve() / p))
+            if place not in places:
+                places.append(place)
+    held = [p for p in places if (p / "dataset.json").is_file()]
+    want = entry.get("manifest_sha256")
+    for p in held:
+        if want and _manifest_sha256(p) == want:
+            return p
+    return (held or places or [None])[0]
+
+
+__all__ = ["REQUIRED_FIELDS", "RUN_FORMAT", "RUN_VERSION", "STAGES", "RunFolder", "RunRecord", "RunStatus"]

@@ -115,5 +115,5 @@ def test_cli_writes_the_plan_and_refuses_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("selfmodel: error: ") and needle in err[0], err
     assert out.read_bytes() == before and not (tmp_path / "b.csv").exists() and not (tmp_path / "d.csv").exists()
-    assert main(["plan-poses", "--robot", "wx200", "--n", "5", "--out", str(out), "--overwrite", "--check-step", "0"]) == 0
+    assert main(["plan-poses", "--robot", "wx200", "--n", "5", "--out", str(out), "--overwrite", "--check-step-rad", "0"]) == 0
     assert "not checked" in capsys.readouterr().out and len(read_poses_csv(out)[1]) == 5

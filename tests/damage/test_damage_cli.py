@@ -67,7 +67,7 @@ def test_diagnose_bad_input(dmg_data, box_arm_dataset, box_arm_run, capsys, tmp_
     gone = tmp_path / "gone-run"
     shutil.copytree(box_arm_run, gone)
     r = json.loads((gone / "run.json").read_text())
-    r["dataset"]["path"] = str(tmp_path / "nowhere")
+    r["dataset"]["path"] = r["dataset"]["absolute_path"] = str(tmp_path / "nowhere")
     (gone / "run.json").write_text(json.dumps(r))
     _fails_cleanly(capsys, ["diagnose", "--run", gone, "--data", box_arm_dataset], "no intact reference")
     # a damaged dataset passed as intact

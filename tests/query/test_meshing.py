@@ -103,9 +103,32 @@ def test_exported_plys_and_renders_face_outward(box_arm_run, box_models, tmp_pat
     from selfmodel.viz.render import belief_mesh
 
     out = tmp_path / "interp"
-    assert main(["interpolate", "--run", str(box_arm_run), "--from=-0.5", "--to=0.5", "--steps", "2",
+    assert main(["interpolate", "--run", str(box_arm_run), "--from=-0.5", "--to=0.5", "--poses", "2",
                  "--resolution", "40", "--out", str(out)]) == 0
-    for ply in sorted(out.glob("step_*.ply")):
+    plys = sorted(out.glob("step_*.ply"))
+    assert [p.name for p in plys] == ["step_00.ply", "step_01.ply"]
+    for ply in plys:
         m = trimesh.load(ply, process=False)
         assert m.is_watertight and m.volume > 0
     assert belief_mesh(box_models["fast"], Q_BOX, 40).volume > 0
+
+
+def test_write_interpolation_refuses_before_any_work(box_models, tmp_path):
+    """An existing step file, too few poses or joints outside the limits: one error, nothing written."""
+    from selfmodel.errors import SelfModelError
+    from selfmodel.query.meshing import write_interpolation
+
+    model = box_models["fast"]
+    out = tmp_path / "interp"
+    out.mkdir()
+    (out / "step_02.ply").write_bytes(b"mine")
+    with pytest.raises(SelfModelError, match="output file exists: .*step_02.ply"):
+        write_interpolation(model, [-0.5], [0.5], out, poses=3, resolution=24)
+    with pytest.raises(SelfModelError, match="at least 2 poses"):
+        write_interpolation(model, [-0.5], [0.5], tmp_path / "b", poses=1, resolution=24)
+    with pytest.raises(SelfModelError, match="outside its limits"):
+        write_interpolation(model, [-0.5], [9.0], tmp_path / "c", poses=2, resolution=24)
+    assert sorted(p.name for p in out.iterdir()) == ["step_02.ply"] and (out / "step_02.ply").read_bytes() == b"mine"
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    written = write_interpolation(model, [-0.5], [0.5], tmp_path / "d", poses=3, resolution=24)
+    assert [(p.name, n > 0) for p, n in written] == [("step_00.ply", True), ("step_01.ply", True), ("step_02.ply", True)]

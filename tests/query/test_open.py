@@ -37,12 +37,12 @@ def test_open_run_without_its_dataset(box_arm_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns("snapshots"))
     rec = json.loads((run / "run.json").read_text())
-    rec["dataset"]["path"] = str(tmp_path / "moved")
+    rec["dataset"]["path"] = rec["dataset"]["absolute_path"] = str(tmp_path / "moved")
     (run / "run.json").write_text(json.dumps(rec))
     model, robot, ds = open_run(run)
     assert ds is None and isinstance(model, LearnedSelfModel)
     robot.close()
-    with pytest.raises(SelfModelError, match="not found"):
+    with pytest.raises(SelfModelError, match="is not at .*pass --data DIR"):
         open_run(run, dataset_required=True)
 
 

@@ -18,7 +18,7 @@ def test_ee_head_and_scratch_train_save_and_predict(box_arm_run):
     from selfmodel.train.checkpoint import read_run
 
     rec = read_run(box_arm_run)
-    ds = Dataset(rec["dataset"]["path"])
+    ds = Dataset(box_arm_run / rec["dataset"]["path"])  # stored relative to the run folder
     tr, te = np.asarray(rec["split"]["train"]), np.asarray(rec["split"]["test"])
     trivial = np.linalg.norm(ds.gather("ee_m", te) - ds.gather("ee_m", tr).mean(0), axis=1).mean()
     for scratch in (False, True):
@@ -44,13 +44,14 @@ def test_ee_head_missing_is_a_clear_error(tmp_path):
 
 def test_cli_task_touch_any_on_oracle(tmp_path, capsys):
     out = tmp_path / "res"
-    rc = main(["task", "touch-any", "--run", "oracle", "--n", "2", "--out", str(out), "--starts", "32"])
+    rc = main(["task", "touch-any", "--oracle", "--n", "2", "--out", str(out), "--starts", "32"])
     assert rc == 0
+    assert "touch-any: 100%" in capsys.readouterr().err  # the progress bar (off with --quiet)
     res = json.loads((out / "touch-any-n2-s0.json").read_text())
     assert res["summary"]["ours"]["mean"] < 0.003 and len(res["rows"]) == 2
     assert "Visual self-model" in (out / "touch-any-n2-s0.md").read_text()
     # refuses to overwrite; bad input is one line
-    assert main(["task", "touch-any", "--run", "oracle", "--n", "2", "--out", str(out)]) != 0
+    assert main(["task", "touch-any", "--oracle", "--n", "2", "--out", str(out), "--quiet"]) != 0
     assert main(["task", "avoid", "--run", str(tmp_path / "nope")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("selfmodel: error: ") and "Traceback" not in "".join(err)
@@ -58,4 +59,7 @@ def test_cli_task_touch_any_on_oracle(tmp_path, capsys):
 
 def test_cli_ee_head(box_arm_run, capsys):
     assert main(["ee-head", "--run", str(box_arm_run), "--steps", "50"]) == 0
-    assert "test EE error" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "test EE error" in cap.out and "EE head: 100%" in cap.err
+    assert main(["ee-head", "--run", str(box_arm_run), "--steps", "50", "--quiet"]) == 0
+    assert capsys.readouterr().err == ""

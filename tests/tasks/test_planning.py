@@ -153,3 +153,20 @@ def test_avoid_on_wx200_oracle(wx200):
     on_base = CollisionChecker(o, box_surface_points(Box((0.0, 0.0, 0.05), (0.2, 0.2, 0.2)), 0.02))
     with pytest.raises(SelfModelError, match="obstacle overlaps"):
         avoid(o, (0.3, 0.0, 0.3), 0.02, on_base, ee=o.ee_position)
+
+
+def test_a_start_within_the_margin_is_left_under_a_reduced_margin(checker):
+    from selfmodel.tasks.planning import escape_start
+
+    # the ball 1 cm from the wall's face (x = -0.1): inside the 2 cm margin, not touching
+    q0 = np.array([-0.1 - R_BALL - 0.01, 0.0])
+    assert not checker.valid(q0)[0]
+    q1, margin = escape_start(checker, q0, seed=0)
+    assert checker.valid(q1)[0]  # the escape state has the full margin
+    assert 0 < margin < 0.02
+    dense = densify(np.stack([q0, q1]), 0.001)
+    clearance = box_distance(WALL, np.c_[dense, np.full(len(dense), 0.5)])
+    assert clearance.min() > 0.5 * 0.01 - 0.015  # never nearer than half the start's clearance (less the face sampling)
+    # touching the wall at the start cannot be escaped
+    with pytest.raises(SelfModelError, match="overlaps the robot at the start pose"):
+        escape_start(checker, np.array([-0.1 - R_BALL + 0.01, 0.0]))

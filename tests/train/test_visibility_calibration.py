@@ -52,41 +52,38 @@ def _look(pos, target):
 
 
 def test_camera_corrections_undo_a_known_calibration_error():
+    from selfmodel.collect.rig import perturb_pose
+
     rng = np.random.default_rng(0)
-    T_nom = [_look(p, (0, 0, 0.4)) for p in ((1, 1, 0.4), (-1, 1, 0.4), (-1, -1, 0.4), (1, -1, 0.4))]
-    w = rng.normal(0, np.radians(0.5), (4, 3))
-    w -= w.mean(0)
-    tau = rng.normal(0, 0.003, (4, 3))
-    tau -= tau.mean(0)
-    T_true = []
-    for T, wc, tc in zip(T_nom, w, tau):
-        M = np.eye(4)
-        M[:3, :3] = Rotation.from_rotvec(wc).as_matrix()
-        c = T[:3, 3]
-        M[:3, 3] = c + tc - M[:3, :3] @ c  # rotate about the camera's centre, then shift it
-        T_true.append(M @ T)
-    est = simulated_errors(T_nom, T_true)
-    for e, wc, tc in zip(est, w, tau):
-        assert np.allclose(e["rotation_rad"], wc, atol=1e-9) and np.allclose(e["translation_m"], tc, atol=1e-9)
-    # points placed by the nominal poses, moved back by the learned form of the correction
-    p_true = rng.uniform(-0.3, 0.3, (4, 200, 3)) + [0, 0, 0.4]
+    pivot = np.array([0.0, 0.0, 0.4])
+    T_nom = [_look(p, (0, 0, 0.4)) for p in ((1, 1, 0.4), (-1, 1, 0.4), (-1, -1, 0.4), (1, -1, 0.4), (0, 0.01, 1.5))]
+    T_true = [perturb_pose(T, rng, 0.5, 0.003) for T in T_nom]
+    truth = simulated_errors(T_nom, T_true, pivot)
+    w = np.array([t["rotation_rad"] for t in truth])
+    tau = np.array([t["translation_m"] for t in truth])
+    assert np.allclose(w.mean(0), 0) and np.allclose(tau.mean(0), 0)  # what a rig can learn: no common motion
+    # points placed by the nominal poses; the truth with its common motion removed
+    p_true = np.broadcast_to(rng.uniform(-0.3, 0.3, (200, 3)) + pivot, (5, 200, 3))  # the same points seen by every camera
     placed = np.stack([(p - Tt[:3, 3]) @ Tt[:3, :3] @ Tn[:3, :3].T + Tn[:3, 3]
                        for p, Tn, Tt in zip(p_true, T_nom, T_true)])
-    calib = CameraCalibration(np.array([T[:3, 3] for T in T_nom]))
+    calib = CameraCalibration(5, pivot)
     with torch.no_grad():
         calib.rot.copy_(torch.as_tensor(w))
         calib.trans.copy_(torch.as_tensor(tau))
-    cam = torch.arange(4)[:, None].expand(4, 200)
-    with torch.no_grad():
+        cam = torch.arange(5)[:, None].expand(5, 200)
         x = calib(torch.as_tensor(placed, dtype=torch.float32), cam).numpy()
-    before = np.linalg.norm(placed - p_true, axis=-1).mean()
-    after = np.linalg.norm(x - p_true, axis=-1).mean()
+    # the corrected points agree with each other up to the common motion (mean over cameras)
+    def relative(a):
+        return a - a.mean(0, keepdims=True)
+    before = np.linalg.norm(relative(placed - p_true), axis=-1).mean()
+    after = np.linalg.norm(relative(x - p_true), axis=-1).mean()
     assert before > 0.005 and after < 0.05 * before
     # points with no camera stay where they are; a common shift of all cameras is not learned
     with torch.no_grad():
         calib.trans.add_(0.01)
+        calib.rot.add_(0.001)
         assert torch.allclose(calib(torch.zeros(1, 2, 3), torch.tensor([[-1, -1]])), torch.zeros(1, 2, 3))
         assert np.allclose(calib(torch.as_tensor(placed, dtype=torch.float32), cam).numpy(), x, atol=1e-6)
-    rec = calib.to_record(1.0)
-    err = calibration_errors(rec, est)
-    assert all(r["rotation_error_deg"] < 1e-4 and r["translation_error_mm"] < 1e-3 for r in err["cameras"])
+    err = calibration_errors(calib.to_record(1.0, pivot), truth)
+    assert all(r["rotation_left_deg"] < 1e-4 and r["shift_left_mm"] < 1e-3 for r in err["cameras"])
+    assert all(r["true_shift_mm"] > 0.1 for r in err["cameras"])

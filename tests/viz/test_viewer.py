@@ -1,8 +1,12 @@
-"""The web viewer, server side (no browser): handles follow the sliders, the port is freed on
-stop, bad hosts and busy ports are refused."""
+"""The web viewer, server side (no browser): the belief follows the sliders, the true robot's
+link meshes are added once and their frames move, the error bound colours the belief, the
+tasks run through selfmodel.tasks, the port is freed on stop, bad hosts and busy ports are
+refused."""
 
 from __future__ import annotations
 
+import io
+import shutil
 import socket
 import subprocess
 import sys
@@ -14,8 +18,14 @@ import pytest
 pytest.importorskip("viser")
 
 from selfmodel.errors import SelfModelError  # noqa: E402
-from selfmodel.query.oracle import OracleSelfModel  # noqa: E402
-from selfmodel.viz.viewer import SelfModelViewer, check_port_free  # noqa: E402
+from selfmodel.query.open import open_run  # noqa: E402
+from selfmodel.query.oracle import DifferentiableOracle, OracleSelfModel  # noqa: E402
+from selfmodel.run import RunFolder  # noqa: E402
+from selfmodel.tasks import make_tasks, paper_obstacle  # noqa: E402
+from selfmodel.tasks.scoring import GroundTruth  # noqa: E402
+from selfmodel.viz.viewer import BELIEF_RGB, SelfModelViewer, check_port_free  # noqa: E402
+from selfmodel.viz.viewer_tasks import damage_summary  # noqa: E402
+from viz_fixtures import staged_run  # noqa: E402, F401 (a fixture)
 
 
 class StubDataset:
@@ -44,29 +54,50 @@ def _bound(port: int) -> bool:
         s.close()
 
 
-def test_handles_follow_the_sliders_and_the_port_is_freed(wx200, oracle):
+def _count_additions(scene) -> list[str]:
+    """Wrap every ``add_*`` of a viser scene so the names of the nodes it adds are recorded
+    (once per node: add_mesh_trimesh calls add_glb)."""
+    added: list[str] = []
+    depth = [0]
+    for attr in dir(scene):
+        fn = getattr(scene, attr)
+        if attr.startswith("add_") and callable(fn):
+            def wrapped(*a, _fn=fn, **kw):
+                if depth[0] == 0:
+                    added.append(kw.get("name", a[0] if a else "?"))
+                depth[0] += 1
+                try:
+                    return _fn(*a, **kw)
+                finally:
+                    depth[0] -= 1
+            setattr(scene, attr, wrapped)
+    return added
+
+
+def test_the_belief_and_the_true_body_follow_the_sliders_and_the_port_is_freed(wx200, oracle):
     v = SelfModelViewer(oracle, wx200, StubDataset(), port=0, resolution=32, preview_resolution=24).start()
     try:
         port = v.port
         assert _bound(port) and v.url == f"http://127.0.0.1:{port}/"
         assert v.wait_idle(60)
-        first = v.handles["belief"].vertices.copy()
+        first = np.asarray(v.belief_mesh.vertices).copy()
         n0 = v.mesh_version
         assert [t.resolution for t in v.timings][-2:] == [24, 32], "preview, then refined"
         v.gui["sliders"][0].value = 1.2  # as a browser's slider would
         assert v.wait_idle(60)
         assert v.mesh_version >= n0 + 2
-        moved = v.handles["belief"].vertices
-        assert not np.array_equal(first.shape, moved.shape) or not np.allclose(first, moved)
+        moved = np.asarray(v.belief_mesh.vertices)
         assert np.allclose(v.q, [1.2, 0, 0, 0])
         # the belief follows: its EE region turned with the waist (arm now along +y, mostly)
-        c = moved.mean(0)
-        assert c[1] > abs(first.mean(0)[1]) + 0.02
-        # the true robot and the observed cloud toggles
-        assert v.handles["true"] is None
+        assert moved.mean(0)[1] > abs(first.mean(0)[1]) + 0.02
+        # the exact oracle's bound is 0 everywhere: the plain colour, and the legend says so
+        assert v.belief_colors is None and "0.0 mm at every vertex" in v.gui["bound_legend"].content
+        assert np.array_equal(v.handles["belief"].color, BELIEF_RGB)
+        # the true robot: hidden until asked, then at the sliders' joints
+        assert not v.true_body.visible
         v.gui["show_true"].value = True
-        true = wx200.posed_mesh(v.q)
-        assert np.allclose(v.handles["true"].vertices, true.vertices, atol=1e-6)
+        assert v.true_body.visible
+        assert np.allclose(v.true_body.world_vertices(), wx200.posed_mesh(v.q).vertices, atol=1e-5)
         v.gui["show_cloud"].value = True
         assert np.allclose(v.handles["cloud"].points, 0.2, atol=1e-3), "the cloud of the nearest pose (1)"
         assert "pose 1" in v.gui["cloud_note"].content
@@ -74,10 +105,63 @@ def test_handles_follow_the_sliders_and_the_port_is_freed(wx200, oracle):
         assert v.handles["cloud"].visible is False
         v.set_joints([0.0, 0.0, 0.0, 0.0], wait=True)
         assert np.allclose([h.value for h in v.gui["sliders"]], 0.0)
+        assert np.allclose(v.true_body.world_vertices(), wx200.posed_mesh(np.zeros(4)).vertices, atol=1e-5)
         assert "triangles" in v.gui["status"].content
     finally:
         v.stop()
     assert not _bound(port), "the port is free after stop"
+
+
+def test_link_meshes_are_added_once_and_the_bound_colours_the_belief(box_arm_run):
+    import trimesh
+
+    model, robot, ds = open_run(box_arm_run)
+    assert model.has_bound  # a fast run keeps its error bound
+    v = SelfModelViewer(model, robot, ds, box_arm_run, port=0, resolution=24, preview_resolution=24).start()
+    try:
+        assert v.wait_idle(60)
+        links = sorted({s.link for s in robot.visual_shapes})
+        assert sorted(v.true_body.frames) == links
+        added = _count_additions(v.server.scene)
+        v.gui["show_true"].value = True
+        for q in (0.7, -0.9):  # two slider updates
+            v.gui["sliders"][0].value = q
+            assert v.wait_idle(60)
+            assert np.allclose(v.true_body.world_vertices(), robot.posed_mesh([q]).vertices, atol=1e-5)
+        assert not [n for n in added if n.startswith("/true")], f"link meshes added again: {added}"
+        assert added.count("/belief") == 2, added  # the belief is the one node made anew per slider update
+        # the bound as vertex colours, through the GLB the browser gets
+        _, b = model.sdf(np.asarray(v.belief_mesh.vertices), v.q, return_bound=True)
+        lo, hi = v.bound_range_m
+        assert np.isclose(lo, b.min()) and np.isclose(hi, b.max()) and hi > lo
+        assert v.belief_colors.shape == (len(v.belief_mesh.vertices), 3) and len(np.unique(v.belief_colors, axis=0)) > 3
+        glb = trimesh.load(io.BytesIO(v.handles["belief"].glb_data), file_type="glb", force="mesh", process=False)
+        assert np.array_equal(np.asarray(glb.visual.vertex_colors)[:, :3], v.belief_colors)
+        assert f"{1e3 * lo:.1f} mm" in v.gui["bound_legend"].content and f"{1e3 * hi:.1f} mm" in v.gui["bound_legend"].content
+        assert v.gui["bound_bar"].visible
+        # the checkbox turns it off (the plain colour) and on again
+        v.gui["show_bound"].value = False
+        assert np.array_equal(v.handles["belief"].color, BELIEF_RGB) and not v.gui["bound_bar"].visible
+        v.gui["show_bound"].value = True
+        assert hasattr(v.handles["belief"], "glb_data")
+    finally:
+        v.stop()
+        robot.close()
+
+
+def test_a_model_without_a_bound_shows_the_plain_colour(box_arm_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns(RunFolder.EVIDENCE, "eval.*", "tasks", "figures"))
+    model, robot, _ = open_run(run)
+    assert not model.has_bound
+    v = SelfModelViewer(model, robot, port=0, resolution=24, preview_resolution=24).start()
+    try:
+        assert v.belief_colors is None and v.bound_range_m is None
+        assert v.gui["show_bound"].disabled and "no error bound" in v.gui["bound_legend"].content
+        assert np.array_equal(v.handles["belief"].color, BELIEF_RGB)
+    finally:
+        v.stop()
+        robot.close()
 
 
 def test_busy_port_and_remote_host_are_refused(wx200, oracle):
@@ -96,34 +180,76 @@ def test_busy_port_and_remote_host_are_refused(wx200, oracle):
         SelfModelViewer(oracle, wx200, host="0.0.0.0", port=0)
 
 
-def test_tasks_buttons(wx200):
-    """touch-any through selfmodel.tasks when it is there; disabled with a note when not."""
-    v = None
+def test_the_three_tasks_run_through_selfmodel_tasks(wx200):
+    """touch-any, touch-ee and avoid from the panel, on the exact differentiable oracle: each
+    answer is checked in the true geometry, and its trajectory plays through the sliders."""
+    import torch
+
+    torch.set_num_threads(1)
+    gt = GroundTruth(wx200)
+    v = SelfModelViewer(DifferentiableOracle(wx200), wx200, port=0, resolution=24, preview_resolution=24).start()
     try:
-        try:
-            from selfmodel.query.oracle import DifferentiableOracle
-            model = DifferentiableOracle(wx200)
-        except Exception:
-            model = OracleSelfModel(wx200)
-        v = SelfModelViewer(model, wx200, port=0, resolution=24, preview_resolution=24).start()
-        if "touch_any" not in v.task_functions:
-            assert v.gui["touch_any"].disabled and "selfmodel.tasks" in v.gui["task_note"].content
-            return
-        assert not v.gui["touch_any"].disabled
-        v.gui["target"].value = (0.25, 0.05, 0.2)
-        out = v._run_task("touch_any")
-        assert "error" not in out, out
-        assert out["steps"] > 0 and v.trajectory is not None
-        v.play(seconds_per_step=0.0, wait=True)
-        assert np.allclose(v.q, v.trajectory[-1], atol=0.006)  # the sliders' 0.01 steps
-        if "avoid" in v.task_functions and not v.gui["avoid"].disabled:
-            out = v._run_task("avoid")
+        for kind, task in (("touch_any", make_tasks(wx200, 1, seed=1, kind="any")[0]),
+                           ("touch_ee", make_tasks(wx200, 1, seed=1, kind="ee")[0])):
+            v.set_joints(np.zeros(4), wait=True)
+            v.gui["target"].value = tuple(task.center_m)
+            v.gui["radius"].value = task.radius_m
+            out = v.run_task(kind)
             assert "error" not in out, out
-            assert v.gui["show_obstacle"].value and v.handles["obstacle"].visible
-            assert v.trajectory is not None and len(v.trajectory) >= 30
+            assert out["status"] == "touched" and out["steps"] >= 30 and v.trajectory is not None
+            v.play(seconds_per_step=0.0, wait=True)
+            assert np.allclose(v.q, out["q_rad"], atol=0.006)  # the sliders' 0.01 steps
+            if kind == "touch_any":
+                assert abs(gt.sphere_distance(np.asarray(out["q_rad"]), task.center_m, task.radius_m)[0]) < 0.003
+            else:
+                assert gt.ee_sphere_distance(np.asarray(out["q_rad"]), task.center_m, task.radius_m)[0] < 0.003
+        box = paper_obstacle(wx200)
+        assert v.obstacle() == box, "the paper's obstacle by default"
+        task = make_tasks(wx200, 1, seed=3, kind="avoid", obstacle=box)[0]
+        v.set_joints(np.zeros(4), wait=True)
+        v.gui["target"].value = tuple(task.center_m)
+        out = v.run_task("avoid")
+        assert "error" not in out, out
+        assert out["status"] == "proposed" and v.gui["show_obstacle"].value and v.handles["obstacle"].visible
+        assert v.trajectory is not None and len(v.trajectory) >= 30
+        assert gt.execute(v.trajectory, box)["collision_free"]
+        assert gt.ee_sphere_distance(v.trajectory[-1], task.center_m, task.radius_m)[0] < 0.003
+        # a start inside the obstacle: one line in the panel, nothing played
+        v.gui["obstacle"].value = (0.0, 0.0, 0.05)
+        out = v.run_task("avoid")
+        assert "obstacle overlaps" in out["error"] and "failed" in v.gui["task_note"].content
     finally:
-        if v is not None:
-            v.stop()
+        v.stop()
+
+
+def test_tasks_of_a_learned_run_and_its_damage_diagnosis(staged_run):
+    model, robot, ds = open_run(staged_run)
+    v = SelfModelViewer(model, robot, ds, staged_run, port=0, resolution=24, preview_resolution=24).start()
+    try:
+        assert not v.gui["touch_ee"].disabled, "the run's EE head is loaded"
+        v.gui["target"].value = (0.25, 0.1, 0.2)
+        out = v.run_task("touch_ee")
+        assert "error" not in out and out["status"] in ("touched", "unreachable"), out
+        assert "joint turn stuck at 45.0 deg" in v.gui["damage"].content
+    finally:
+        v.stop()
+        robot.close()
+    summary = damage_summary(staged_run)
+    assert "damage experiment" in summary and "Recovery" not in summary  # the experiment holds its own recovery
+
+
+def test_without_an_ee_head_the_ee_tasks_say_what_is_missing(box_arm_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns("ee_*", "eval.*", "tasks", "figures"))
+    model, robot, _ = open_run(run)
+    v = SelfModelViewer(model, robot, None, run, port=0, resolution=16, preview_resolution=16).start()
+    try:
+        assert v.gui["touch_ee"].disabled and v.gui["avoid"].disabled and not v.gui["touch_any"].disabled
+        assert "selfmodel ee-head" in v.gui["task_note"].content
+        assert "needs an end-effector predictor" in v.run_task("touch_ee")["error"]
+    finally:
+        v.stop()
+        robot.close()
 
 
 def test_cli_view_bad_input(tmp_path):

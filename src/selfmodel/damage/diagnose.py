@@ -10,7 +10,10 @@ for checking and never used by it.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
+from tqdm import tqdm
 
 from ..data import Dataset
 from ..errors import SelfModelError
@@ -68,12 +71,13 @@ def diagnose(
     detect_cfg: DetectConfig = DetectConfig(),
     identify_cfg: IdentifyConfig = IdentifyConfig(),
     always_identify: bool = False,
+    progress: bool = False,
 ) -> tuple[Diagnosis, dict]:
     """Detect and identify a change from the observations in dataset ``data`` (a path or a
     :class:`selfmodel.Dataset`) against the intact dataset ``intact``.
 
     Returns the diagnosis and a JSON-ready record (the diagnosis, the datasets, and the
-    damage ``data`` records, for checking)."""
+    damage ``data`` records, for checking). ``progress``: a bar of the four stages on stderr."""
     ds = data if isinstance(data, Dataset) else Dataset(data)
     ref_ds = intact if isinstance(intact, Dataset) else Dataset(intact)
     check_intact(ref_ds)
@@ -90,10 +94,22 @@ def diagnose(
             raise SelfModelError(f"pose {bad[0]} is out of range for {ds.path} ({len(ds)} poses)")
     obs = Observations.from_dataset(ds, indices)
     ref = Observations.from_dataset(ref_ds, reference_indices(ref_ds, detect_cfg))
-    cal = calibrate(model, ref, detect_cfg)
-    paired = paired_reference(model, obs, ref_ds, detect_cfg) if ref_ds.path.resolve() != ds.path.resolve() else None
-    det = detect(model, obs, cal, detect_cfg, paired)
-    dg = identify(model, obs, det, cal, identify_cfg, run_search=True if always_identify else None)
+    # a bad input refused by a stage prints its one line, not a bar as well: the bar shows
+    # (after a second) once a stage is done, naming the stage now running
+    with tqdm(total=4, desc="diagnose", unit="stage", disable=not progress, file=sys.stderr, delay=1.0) as bar:
+
+        def done(next_stage: str) -> None:
+            bar.set_postfix_str(next_stage, refresh=False)
+            bar.update()
+
+        cal = calibrate(model, ref, detect_cfg)
+        done("intact poses with the same commands")
+        paired = paired_reference(model, obs, ref_ds, detect_cfg) if ref_ds.path.resolve() != ds.path.resolve() else None
+        done("detect")
+        det = detect(model, obs, cal, detect_cfg, paired)
+        done("identify (joint search)")
+        dg = identify(model, obs, det, cal, identify_cfg, run_search=True if always_identify else None)
+        done("done")
     record = {
         "observations": str(ds.path),
         "intact_reference": str(ref_ds.path),

@@ -60,6 +60,8 @@ class ExperimentConfig:
     """torch threads while training."""
     adapt: bool = True
     """Run the recovery step."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the self-model computes and is adapted."""
 
 
 def collect_case(intact_ds, damage, out: Path, poses: int, seed: int, workers: int = 1, progress: bool = False):
@@ -83,30 +85,32 @@ def collect_case(intact_ds, damage, out: Path, poses: int, seed: int, workers: i
                            progress=progress, damage=damage, shard_size=25)
 
 
-def _slug(case: str) -> str:
+def case_slug(case: str) -> str:
+    """A damage case ('stuck:elbow:90') as a folder name ('stuck_elbow_90')."""
     return "".join(c if c.isalnum() or c in "-." else "_" for c in case)
 
 
 def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = ExperimentConfig(), *,
-                   progress: bool = True, log=print) -> dict:
-    """Run every case; returns the record also written to ``out/experiment.json``."""
+                   progress: bool = True, log=print, data: str | Path | None = None) -> dict:
+    """Run every case; returns the record also written to ``out/experiment.json``. The intact
+    reference is the run's dataset (``data``: that dataset moved elsewhere)."""
     run, out = Path(run), Path(out)
     record = RunFolder(run).read()
-    intact_path = record.dataset_path or Path("")
-    if not (intact_path / "dataset.json").exists():
-        raise SelfModelError(f"no intact reference: the run's dataset {intact_path} is not on this machine")
-    intact = Dataset(intact_path)
+    try:
+        intact = Dataset(record.dataset_folder(data))
+    except SelfModelError as e:
+        raise SelfModelError(f"no intact reference: {e}") from None
     damages = [Damage.parse(c).resolved(intact.robot) for c in cfg.cases]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
-    model = LearnedSelfModel.load(run, record=record)
+    model = LearnedSelfModel.load(run, record=record).to(cfg.device)
     seed = int(intact.seed)
     result = {"run": str(run.resolve()), "intact_data": str(intact.path), "config": asdict(cfg), "cases": []}
     for case, dmg in zip(cfg.cases, damages):
         t0 = time.perf_counter()
-        slug = _slug(case)
+        slug = case_slug(case)
         log(f"[{case}] collecting {cfg.observations} observations of the damaged robot ({dmg.describe()})")
         obs_ds = collect_case(intact, dmg, out / slug / "observe", cfg.observations, seed, cfg.workers, progress)
         dg, drec = diagnose(model, obs_ds, intact, poses=cfg.observations, always_identify=True)
@@ -119,7 +123,7 @@ def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = Exp
             new_ds = collect_case(intact, dmg, out / slug / "adapt-data", n_poses, seed + 1000, cfg.workers, progress)
             ev_ds = collect_case(intact, dmg, out / slug / "eval-data", cfg.eval_poses, seed + 2000, cfg.workers, progress)
             acfg = AdaptConfig(epochs=cfg.epochs, report_every=cfg.report_every, eval_poses=cfg.eval_poses,
-                               resolution=cfg.resolution, threads=cfg.threads)
+                               resolution=cfg.resolution, threads=cfg.threads, device=cfg.device)
             row["recovery"] = adapt(run, new_ds.path, out / slug / "run-adapted", acfg, eval_data=ev_ds.path,
                                     overwrite=True, progress=progress, log=lambda s: log(f"[{case}] {s}"))
         row["seconds"] = time.perf_counter() - t0

@@ -72,6 +72,8 @@ class AdaptConfig:
     """torch CPU threads while training."""
     seed: int = 0
     """Seed of the training batches and the surface samples."""
+    device: str = "cpu"
+    """'cpu' or 'cuda': where the model is trained and its belief measured."""
 
 
 def steps_per_epoch(n_train: int, poses_per_step: int) -> int:
@@ -193,7 +195,7 @@ def adapt(
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, cfg.threads))
     try:
-        before_model = LearnedSelfModel.load(run)
+        before_model = LearnedSelfModel.load(run).to(cfg.device)
         before = belief_chamfer(before_model, qs, targets, cfg.resolution, cfg.chamfer_samples, cfg.seed)
         err0 = _obs_error(before_model, ev, eval_idx)
         intact = (belief_chamfer(before_model, qs, intact_targets, cfg.resolution, cfg.chamfer_samples, cfg.seed)
@@ -214,11 +216,11 @@ def adapt(
         while epochs_done < cfg.epochs:
             epochs_done = min(cfg.epochs, epochs_done + cfg.report_every)
             tcfg = replace(base, steps=epochs_done * spe, lr=lr, seed=cfg.seed, threads=max(1, cfg.threads),
-                           val_every_s=1e9, checkpoint_every_s=1e9, device="cpu")
+                           val_every_s=1e9, checkpoint_every_s=1e9, device=cfg.device)
             train(ds.path, out, tcfg, resume=not first, overwrite=overwrite and first, progress=progress, init_from=run)
             first = False
             st = read_run(out)["status"]
-            m = LearnedSelfModel.load(out)
+            m = LearnedSelfModel.load(out).to(cfg.device)
             c = belief_chamfer(m, qs, targets, cfg.resolution, cfg.chamfer_samples, cfg.seed)
             curve.append({"epoch": epochs_done, "step": int(st["step"]), "train_seconds": float(st["seconds"]),
                           "chamfer_m": c, "chamfer_mean_m": _nanmean(c), "prediction_error_m": _obs_error(m, ev, eval_idx)})

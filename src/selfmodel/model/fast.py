@@ -170,6 +170,18 @@ class PartShapes(nn.Module):
             self.biases.append(nn.Parameter(torch.zeros(parts, 1, b)))
         self.bound_center = nn.Parameter(0.3 * torch.randn(parts, 1, 3, generator=generator))
         self.bound_log_radius = nn.Parameter(torch.full((parts, 1), math.log(0.1)))
+        # the largest a part's ball may grow (network units): a ball that grows to hold half
+        # the robot would send most queries through its network and invite ghost surfaces
+        self.register_buffer("max_radius", torch.full((parts, 1), math.inf))
+        self._register_load_state_dict_pre_hook(self._fill_max_radius)
+
+    def _fill_max_radius(self, state_dict, prefix, *args, **kwargs) -> None:
+        """Weights saved before the cap existed load uncapped."""
+        state_dict.setdefault(prefix + "max_radius", torch.full((self.parts, 1), math.inf))
+
+    def radius(self) -> torch.Tensor:
+        """(K, 1) the balls' radii, capped at :attr:`max_radius`."""
+        return torch.minimum(self.bound_log_radius.exp(), self.max_radius)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """[x, sin(pi 2^l x), cos(pi 2^l x)] for l < L, by the double-angle recurrence (two
@@ -199,7 +211,7 @@ class PartShapes(nn.Module):
         ``reach`` of the ball's surface, fading out (smoothstep) to nothing at ``2 reach``.
         Beyond, the part is its ball and its network is not evaluated at all (the same in
         training and in queries), which makes queries away from the body cheap."""
-        ball = (x_part - self.bound_center).norm(dim=-1) - self.bound_log_radius.exp()
+        ball = (x_part - self.bound_center).norm(dim=-1) - self.radius()
         reach = self.cfg.residual_reach
         if reach <= 0:
             h = self.features(x_part)
@@ -290,6 +302,11 @@ class FastSDFNet(nn.Module):
         # a part that explains no points (an invisible joint) starts as a 1 mm ball
         r = normalizer.distance_to_net(np.where(radii > 0, np.maximum(radii, 0.01), 0.001))
         self.shapes.bound_log_radius.copy_(torch.log(torch.as_tensor(r, **f32))[:, None])
+        # a ball may grow to 1.75 times its estimate, the RMS radius of its points (and at least 2 cm
+        # more): the farthest point of a uniform rod lies at 1.73 RMS radii; enough to cover its
+        # part, not to swallow its neighbours
+        cap = np.maximum(1.75 * r, r + normalizer.distance_to_net(0.02))
+        self.shapes.max_radius.copy_(torch.as_tensor(cap, **f32)[:, None])
 
     @torch.no_grad()
     def init_from_observation(self, cloud_net: torch.Tensor, q_net: torch.Tensor) -> None:

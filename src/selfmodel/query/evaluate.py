@@ -126,13 +126,18 @@ def check_compatible(model: LearnedSelfModel, ds: Dataset) -> None:
         raise SelfModelError(f"the dataset {ds.path} has other scene bounds or joint limits than this model")
 
 
-def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfig = EvalConfig(), progress: bool = True) -> dict:
+def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfig = EvalConfig(), progress: bool = True,
+             device: str = "cpu") -> dict:
+    """Evaluate the run's model (computing on ``device``) on ``cfg.split`` of its dataset (``data``:
+    that dataset at another place, after a move; another dataset is refused, see
+    :meth:`selfmodel.run.RunRecord.dataset_folder`); ``progress``: a bar on stderr. Writes
+    RUN/eval.json and eval.md."""
     import trimesh
     from tqdm import tqdm
 
     run_dir = Path(run_dir)
-    model = LearnedSelfModel.load(run_dir)
-    ds = Dataset(data) if data is not None else run_dataset(model.record)
+    model = LearnedSelfModel.load(run_dir).to(device)
+    ds = run_dataset(model.record, data)
     check_compatible(model, ds)
     if cfg.split not in ("train", "val", "test"):
         raise SelfModelError(f"unknown split {cfg.split!r}; use train, val or test")

@@ -10,11 +10,15 @@ SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from .._io import atomic_write_bytes
 from ..errors import SelfModelError
 
 if TYPE_CHECKING:
@@ -111,3 +115,44 @@ def model_mesh(model: SelfModel, joints_rad, resolution: int = 256, coarse_facto
     """The belief mesh of a :class:`SelfModel` at one pose: :meth:`SelfModel.mesh` (the same
     coarse-to-fine mesher, outward faces), with this module's default resolution."""
     return model.mesh(joints_rad, resolution=resolution, coarse_factor=coarse_factor)
+
+
+def _joint_set(model: SelfModel, q, what: str) -> np.ndarray:
+    """``q`` as (dof,) radians within the model's joint limits, else one clear error."""
+    a = np.asarray(q, dtype=np.float64)
+    if a.shape != (model.dof,):
+        raise SelfModelError(f"{what} needs {model.dof} joint values (radians); got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise SelfModelError(f"{what} contains NaN or infinity")
+    lo, hi = model.joint_limits_rad
+    for name, v, a_lo, a_hi in zip(model.joint_names, a, lo, hi):
+        if not a_lo - 1e-9 <= v <= a_hi + 1e-9:
+            raise SelfModelError(f"{what}: joint {name} = {v:.4f} rad is outside its limits [{a_lo:.4f}, {a_hi:.4f}] rad")
+    return a
+
+
+def write_interpolation(model: SelfModel, q_from_rad, q_to_rad, out_dir, poses: int = 5, resolution: int = 192, *,
+                        progress: bool = False) -> list[tuple[Path, int]]:
+    """Belief meshes at ``poses`` evenly spaced joint sets of the straight joint-space path
+    ``q_from_rad -> q_to_rad`` (both ends included), written as ``OUT_DIR/step_XX.ply``
+    (atomic writes; an existing file is refused before any work). ``progress``: a bar on
+    stderr. Returns each file with its number of triangles."""
+    q0, q1 = _joint_set(model, q_from_rad, "the start joints"), _joint_set(model, q_to_rad, "the end joints")
+    if isinstance(poses, bool) or not isinstance(poses, (int, np.integer)) or poses < 2:
+        raise SelfModelError(f"an interpolation needs at least 2 poses; got {poses!r}")
+    out = Path(out_dir)
+    paths = [out / f"step_{k:02d}.ply" for k in range(poses)]
+    for path in paths:
+        if path.exists():
+            raise SelfModelError(f"output file exists: {path}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
+    written = []
+    for path, a in tqdm(list(zip(paths, np.linspace(0.0, 1.0, poses))), desc="interpolate", unit="mesh",
+                        disable=not progress, file=sys.stderr):
+        mesh = model_mesh(model, (1 - a) * q0 + a * q1, resolution)
+        atomic_write_bytes(path, mesh.export(file_type="ply"))
+        written.append((path, int(len(mesh.faces))))
+    return written

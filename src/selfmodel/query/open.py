@@ -28,7 +28,7 @@ class OpenedRun(NamedTuple):
 
 
 def open_run(run: str | Path | RunFolder, *, oracle: bool = False, device: str = "cpu", robot_required: bool = True,
-             dataset_required: bool = False) -> OpenedRun:
+             dataset_required: bool = False, data: str | Path | None = None) -> OpenedRun:
     """The self-model, the robot and the dataset of the run folder ``run``.
 
     Args:
@@ -40,6 +40,9 @@ def open_run(run: str | Path | RunFolder, *, oracle: bool = False, device: str =
         robot_required: a robot that cannot be loaded is an error (else: ``robot`` None; the
             oracle always needs it).
         dataset_required: a dataset that cannot be opened is an error (else: ``dataset`` None).
+        data: the run's dataset at another place (``--data``, after a move); it must be the
+            dataset the run was trained on (:meth:`RunRecord.dataset_folder`), and any
+            problem with it is an error.
 
     Every problem (no run, a malformed run.json, weights that do not fit, a missing robot or
     dataset that is required) is one :class:`SelfModelError` line.
@@ -49,9 +52,9 @@ def open_run(run: str | Path | RunFolder, *, oracle: bool = False, device: str =
     model: SelfModel = LearnedSelfModel.load(folder.path, device, record=record)
     robot = _robot(record, required=robot_required or oracle)
     try:
-        dataset = run_dataset(record)
+        dataset = run_dataset(record, data)
     except SelfModelError:
-        if dataset_required:
+        if dataset_required or data is not None:
             if robot is not None:
                 robot.close()
             raise
@@ -61,11 +64,10 @@ def open_run(run: str | Path | RunFolder, *, oracle: bool = False, device: str =
     return OpenedRun(model, robot, dataset)
 
 
-def run_dataset(record: RunRecord) -> Dataset:
-    """The dataset a run was trained on (a SelfModelError line when it cannot be opened)."""
-    if record.dataset_path is None:
-        raise SelfModelError(f"the run {record.folder} does not name its dataset")
-    return Dataset(record.dataset_path)
+def run_dataset(record: RunRecord, data: str | Path | None = None) -> Dataset:
+    """The dataset a run was trained on, where the record says or at ``data`` (the same dataset
+    moved; :meth:`RunRecord.dataset_folder`); a SelfModelError line when it cannot be opened."""
+    return Dataset(record.dataset_folder(data))
 
 
 def _robot(record: RunRecord, required: bool) -> Robot | None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from .._io import atomic_write_json
 from ..data import Dataset
@@ -98,11 +100,10 @@ def head_kind(preset: str) -> str:
 
 
 def run_ee_data(run_dir: Path, data: Path | None, record: RunRecord | None = None):
-    """(record, normalizer, joints by split, true EE points by split) of a run's dataset."""
+    """(record, normalizer, joints by split, true EE points by split) of a run's dataset
+    (``data``: that dataset moved elsewhere; :meth:`~selfmodel.run.RunRecord.dataset_folder`)."""
     rec = record if record is not None else RunFolder(run_dir).read()
-    path = Path(data) if data is not None else (rec.dataset_path or Path(""))
-    if not (path / "dataset.json").exists():
-        raise SelfModelError(f"the dataset of run {run_dir} is not at {path}; pass --data")
+    path = rec.dataset_folder(data)
     ds = Dataset(path)
     split = {k: np.asarray(v, dtype=np.int64) for k, v in rec.split.items()}
     for k in ("train", "test"):
@@ -115,10 +116,10 @@ def run_ee_data(run_dir: Path, data: Path | None, record: RunRecord | None = Non
     return rec, rec.normalizer, q, ee
 
 
-def _fit(params, predict, x_train, y_train, steps: int, lr: float) -> float:
+def _fit(params, predict, x_train, y_train, steps: int, lr: float, progress: bool = False, label: str = "EE head") -> float:
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.tensor(0.0)
-    for s in range(steps):
+    for s in tqdm(range(steps), desc=label, unit="step", disable=not progress, file=sys.stderr, mininterval=0.5):
         for g in opt.param_groups:
             g["lr"] = lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
         loss = (predict(x_train) - y_train).abs().sum(-1).mean()
@@ -134,10 +135,23 @@ def _errors(pred_world: np.ndarray, ee: np.ndarray) -> dict:
             "poses": int(len(e))}
 
 
-def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConfig(), data=None) -> dict:
-    """Train the EE head of a run (``scratch=False``) or the scratch baseline (``True``) and save
-    it in the run folder. Returns the report: test (and train) EE errors in metres, settings, time."""
+def _torch_device(name: str) -> torch.device:
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError) as e:
+        raise SelfModelError(f"unknown device {name!r}: {e}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SelfModelError("--device cuda was asked for but no CUDA device is available")
+    return dev
+
+
+def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConfig(), data=None, *,
+                  device: str = "cpu", progress: bool = False) -> dict:
+    """Train the EE head of a run (``scratch=False``) or the scratch baseline (``True``) on
+    ``device`` and save it in the run folder; ``progress``: a bar on stderr. Returns the report:
+    test (and train) EE errors in metres, settings, time."""
     run = RunFolder(run_dir)
+    dev = _torch_device(device)
     rec, norm, q, ee = run_ee_data(run.path, data)
     preset = rec.preset
     kind = head_kind(preset)
@@ -146,33 +160,35 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
     t0 = time.perf_counter()
     try:
         torch.manual_seed(cfg.seed)
-        y = {k: torch.as_tensor(norm.points_to_net(v), dtype=torch.float32) for k, v in ee.items()}
-        q_net = {k: torch.as_tensor(norm.joints_to_net(v), dtype=torch.float32) for k, v in q.items()}
+        y = {k: torch.as_tensor(norm.points_to_net(v), dtype=torch.float32, device=dev) for k, v in ee.items()}
+        q_net = {k: torch.as_tensor(norm.joints_to_net(v), dtype=torch.float32, device=dev) for k, v in q.items()}
         if not scratch:
-            model = LearnedSelfModel.load(run.path, record=rec)
+            model = LearnedSelfModel.load(run.path, record=rec).to(dev)
             with torch.no_grad():
-                feats = {k: model.kinematic_features(torch.as_tensor(v, dtype=torch.float32)).float() for k, v in q.items()}
-            head = EEHeadNet(feats["train"].shape[1], cfg.hidden, kind)
-            final = _fit(head.parameters(), head, feats["train"], y["train"], cfg.steps, cfg.lr)
+                feats = {k: model.kinematic_features(torch.as_tensor(v, dtype=torch.float32, device=dev)).float()
+                         for k, v in q.items()}
+            head = EEHeadNet(feats["train"].shape[1], cfg.hidden, kind).to(dev)
+            final = _fit(head.parameters(), head, feats["train"], y["train"], cfg.steps, cfg.lr, progress, "EE head")
             with torch.no_grad():
-                pred = {k: norm.points_to_world(head(f).double()).numpy() for k, f in feats.items()}
-            tensors = {f"head.{k}": v for k, v in head.state_dict().items()}
+                pred = {k: norm.points_to_world(head(f).double()).cpu().numpy() for k, f in feats.items()}
+            tensors = {f"head.{k}": v.cpu() for k, v in head.state_dict().items()}
             n_features = feats["train"].shape[1]
         else:
-            net = build_model(preset, norm, rec.model_config, seed=cfg.seed)
+            net = build_model(preset, norm, rec.model_config, seed=cfg.seed).to(dev)
             kin = net.kinematic_features
             with torch.no_grad():
                 n_features = kin(q_net["train"][:1]).shape[1]
-            head = EEHeadNet(n_features, cfg.hidden, kind)
+            head = EEHeadNet(n_features, cfg.hidden, kind).to(dev)
             mods = nn.ModuleDict({"net": net, "head": head})
 
             def predict(x):
                 return head(kin(x))
 
-            final = _fit(mods.parameters(), predict, q_net["train"], y["train"], cfg.steps, cfg.lr_scratch)
+            final = _fit(mods.parameters(), predict, q_net["train"], y["train"], cfg.steps, cfg.lr_scratch, progress,
+                         "EE scratch network")
             with torch.no_grad():
-                pred = {k: norm.points_to_world(predict(v).double()).numpy() for k, v in q_net.items()}
-            tensors = {f"{k}": v for k, v in mods.state_dict().items()}
+                pred = {k: norm.points_to_world(predict(v).double()).cpu().numpy() for k, v in q_net.items()}
+            tensors = {f"{k}": v.cpu() for k, v in mods.state_dict().items()}
     finally:
         torch.set_num_threads(old_threads)
     seconds = time.perf_counter() - t0
@@ -190,6 +206,16 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
     save_tensors(run.ee_file(scratch), tensors, metadata=meta)
     _update_report(run, report)
     return report
+
+
+def report_text(report: dict) -> str:
+    """One line of a :func:`train_ee_head` report: the test EE error beside the paper's."""
+    e = report["errors"]["test"]
+    which = ("scratch network" if report["which"] == "scratch"
+             else f"EE head ({report['head_kind']}, {report['features']} features)")
+    return (f"{which}: test EE error {e['mean_m'] * 100:.2f} +- {e['std_m'] * 100:.2f} cm over {e['poses']} poses "
+            f"(train {report['errors']['train']['mean_m'] * 100:.2f} cm; paper: 0.5 cm head, 1.3 cm scratch), "
+            f"{report['seconds']:.1f} s")
 
 
 def _update_report(run: RunFolder, report: dict) -> None:
@@ -254,7 +280,7 @@ class EEPredictor:
 
             def fn(q):
                 f = model.kinematic_features(q.float())
-                return norm.points_to_world(head(f.float()).to(q.dtype))
+                return norm.points_to_world(head.to(f.device)(f.float()).to(q.dtype))
 
             return cls(fn, "head", report)
         net = build_model(rec.preset, norm, rec.model_config, seed=0)
@@ -268,6 +294,7 @@ class EEPredictor:
 
         def fn_scratch(q):
             q_net = norm.joints_to_net(q.float())
-            return norm.points_to_world(head(kin(q_net)).to(q.dtype))
+            net.to(q.device)
+            return norm.points_to_world(head.to(q.device)(kin(q_net)).to(q.dtype))
 
         return cls(fn_scratch, "scratch", report)

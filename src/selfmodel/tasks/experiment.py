@@ -8,12 +8,18 @@ in the paper's layout with the paper's numbers beside ours.
 
 from __future__ import annotations
 
+import json
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from .._io import atomic_write_bytes
 from ..errors import SelfModelError
 from ..query.base import SelfModel
 from ..query.learned import LearnedSelfModel
@@ -38,6 +44,9 @@ PAPER = {
            "0.5/0.5": (0.0304, 0.0087), "0.2/0.8": (0.0410, 0.0110), "seconds": 4.93},
     "avoid": {"proposed": 95, "collision_free": 92, "seconds": 7.43},
     "ee_head": {"head_m": 0.005, "scratch_m": 0.013},
+    # the rest of the paper's headline numbers, kept here so that every module quotes one copy
+    "eval": {"accuracy": "about 1% of the workspace (physical robot)", "mesh_seconds": 2.4},
+    "damage": {"observations": 50, "epochs": 100, "minutes": 8.13},
 }
 
 
@@ -51,25 +60,32 @@ class Subject:
         self.robot = robot if robot is not None else load_robot(model.robot_spec)
 
 
-def load_subject(run: str | Path, robot_name: str = "wx200") -> Subject:
-    """``run`` = 'oracle' (the exact, differentiable oracle of ``robot_name``) or a run folder
-    (its LearnedSelfModel, its EE head and scratch baseline when trained, its training EE points);
-    the run's record is read once."""
-    if str(run) == "oracle":
-        robot = load_robot(robot_name)
-        model = DifferentiableOracle(robot)
-        return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model), robot=robot)
+def oracle_subject(robot_name: str = "wx200", device: str = "cpu") -> Subject:
+    """The exact, differentiable oracle of the built-in robot ``robot_name`` (the upper bound)
+    with its exact EE point, computing on ``device``."""
+    robot = load_robot(robot_name)
+    model = DifferentiableOracle(robot).to(device)
+    return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model), robot=robot)
+
+
+def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None = None) -> Subject:
+    """The learned self-model of the run folder ``run`` (computing on ``device``), its EE head
+    and scratch baseline when trained, and its training EE points (from its dataset; ``data``:
+    that dataset moved elsewhere, which must open); the run's record is read once. The exact
+    oracle is :func:`oracle_subject`."""
     folder = RunFolder(run)
     if not folder.exists():
-        raise SelfModelError(f"no run at {folder.path} (expected {folder.record}); or pass --run oracle")
+        raise SelfModelError(f"no run at {folder.path} (expected {folder.record}); or use the exact oracle (--oracle)")
     record = folder.read()
-    model = LearnedSelfModel.load(folder.path, record=record)
+    model = LearnedSelfModel.load(folder.path, record=record).to(device)
     ee = EEPredictor.from_run(folder.path, model, record=record) if folder.ee_head.exists() else None
     scratch = EEPredictor.from_run(folder.path, scratch=True, record=record) if folder.ee_scratch.exists() else None
     try:
-        _, _, _, ee_sets = run_ee_data(folder.path, None, record)
+        _, _, _, ee_sets = run_ee_data(folder.path, data, record)
         train_ee = ee_sets["train"]
     except SelfModelError:
+        if data is not None:
+            raise
         train_ee = None
     return Subject(model, f"{model.preset} ({folder.path})", ee, scratch, train_ee, robot=load_robot(record.robot))
 
@@ -88,8 +104,14 @@ def _baselines(robot, tasks, gt: GroundTruth, seed: int, score) -> dict:
     return {"initial": [score(q_home, t) for t in tasks], "random": [score(q, t) for q, t in zip(q_rand, tasks)]}
 
 
+def _bar(tasks: list, label: str, progress: bool):
+    """The tasks, with a progress bar on stderr when ``progress``."""
+    return tqdm(tasks, desc=label, unit="task", disable=not progress, file=sys.stderr, mininterval=0.5)
+
+
 def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptions = TouchOptions(),
-                  progress=None) -> dict:
+                  progress: bool = False) -> dict:
+    """Touch-any on ``n`` seeded problems; ``progress``: a bar on stderr."""
     robot = subject.robot
     gt = GroundTruth(robot)
     tasks = make_tasks(robot, n, seed, "any")
@@ -99,14 +121,12 @@ def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchO
 
     base = _baselines(robot, tasks, gt, seed, score)
     rows = []
-    for i, t in enumerate(tasks):
+    for i, t in enumerate(_bar(tasks, "touch-any", progress)):
         res = touch(subject.model, t.center_m, t.radius_m, options=options)
         rows.append({"task": t.to_dict(), "error_m": score(res.q_rad, t), "signed_distance_m":
                      float(gt.sphere_distance(res.q_rad, t.center_m, t.radius_m)[0]),
                      "valid_pose": bool(robot.is_valid(res.q_rad)), "initial_m": base["initial"][i],
                      "random_m": base["random"][i], **res.to_dict()})
-        if progress:
-            progress(i + 1, len(tasks))
     summary = {"initial": _stats(base["initial"]), "random": _stats(base["random"]),
                "ours": _stats([r["error_m"] for r in rows]), "seconds": _stats([r["seconds"] for r in rows]),
                "touched": sum(r["status"] == "touched" for r in rows),
@@ -116,7 +136,9 @@ def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchO
 
 
 def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptions = TouchOptions(),
-                 sweep=PAPER_SWEEP, progress=None) -> dict:
+                 sweep=PAPER_SWEEP, progress: bool = False) -> dict:
+    """Touch-ee on ``n`` seeded problems, with every lambda of ``sweep`` and the scratch network;
+    ``progress``: a bar on stderr."""
     if subject.ee is None:
         raise SelfModelError("touch-ee needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
     robot = subject.robot
@@ -131,7 +153,7 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
     if subject.ee_scratch is not None:
         methods.append(("scratch", subject.ee_scratch, 1.0, 0.0))
     rows = []
-    for i, t in enumerate(tasks):
+    for i, t in enumerate(_bar(tasks, "touch-ee", progress)):
         row = {"task": t.to_dict(), "initial_m": base["initial"][i], "random_m": base["random"][i], "methods": {}}
         if subject.train_ee_m is not None:
             row["target_to_train_ee_m"] = float(np.min(np.linalg.norm(subject.train_ee_m - np.asarray(t.center_m), axis=1)))
@@ -139,8 +161,6 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
             res = touch(subject.model, t.center_m, t.radius_m, ee=ee, lambda_ee=a, lambda_sdf=b, options=options)
             row["methods"][name] = {"error_m": score(res.q_rad, t), **res.to_dict()}
         rows.append(row)
-        if progress:
-            progress(i + 1, len(tasks))
     summary = {"initial": _stats(base["initial"]), "random": _stats(base["random"])}
     for name, *_ in methods:
         summary[name] = _stats([r["methods"][name]["error_m"] for r in rows])
@@ -160,7 +180,10 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
 
 def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptions = TouchOptions(),
               rules=("min", "sum"), planner: str = "rrtconnect", margin_m: float = 0.02, tau: float | None = None,
-              spacing_m: float = 0.02, interior_m: float | None = 0.05, time_limit_s: float = 2.0, obstacle: Box | None = None, progress=None) -> dict:
+              spacing_m: float = 0.02, interior_m: float | None = 0.05, time_limit_s: float = 2.0, obstacle: Box | None = None,
+              progress: bool = False) -> dict:
+    """Avoid on ``n`` seeded problems with each collision rule of ``rules``; ``progress``: a bar
+    on stderr per rule."""
     if subject.ee is None:
         raise SelfModelError("avoid needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
     robot = subject.robot
@@ -178,12 +201,13 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
         checker = CollisionChecker(subject.model, pts, rule=rule, margin_m=margin_m, tau=tau)
         setup_s = time.perf_counter() - t0
         rows = []
-        for i, t in enumerate(tasks):
+        for i, t in enumerate(_bar(tasks, f"avoid ({rule})", progress)):
             res = avoid(subject.model, t.center_m, t.radius_m, checker, ee=subject.ee, q_start=q_home,
                         touch_options=options, planner=planner, time_limit_s=time_limit_s, seed=seed + i)
             row = {"task": t.to_dict(), "status": res.status, "seconds": res.seconds,
                    "goal_seconds": res.goal.seconds, "plan_seconds": None if res.plan is None else res.plan.seconds,
                    "waypoints": None if res.path_rad is None else int(len(res.path_rad)),
+                   "escape_margin_m": res.escape_margin_m,
                    "path_rad": None if res.path_rad is None else res.path_rad.tolist()}
             if res.path_rad is not None:
                 ex = gt.execute(res.path_rad, box)
@@ -191,8 +215,6 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
                            states_executed=ex["states_checked"],
                            ee_error_m=float(gt.ee_sphere_distance(res.path_rad[-1], t.center_m, t.radius_m)[0]))
             rows.append(row)
-            if progress:
-                progress(i + 1, len(tasks))
         proposed = [r for r in rows if r["status"] == "proposed"]
         out["rules"][rule] = {
             "checker": checker.describe(), "setup_seconds": setup_s,
@@ -200,6 +222,7 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
             "ee_error": _stats([r["ee_error_m"] for r in proposed]), "seconds": _stats([r["seconds"] for r in rows]),
             "min_distance": _stats([r["min_distance_m"] for r in proposed]),
             "statuses": {s: sum(r["status"] == s for r in rows) for s in sorted({r["status"] for r in rows})},
+            "escaped_start": sum(r["escape_margin_m"] is not None for r in rows),
             "rows": rows,
         }
     return out
@@ -263,9 +286,73 @@ def markdown(res: dict) -> str:
             + "\n".join(lines) + "\n")
 
 
+@dataclass(frozen=True)
+class AvoidOptions:
+    """The avoid task's collision check and planner (see :class:`~selfmodel.tasks.planning.CollisionChecker`)."""
+
+    planner: Literal["rrtconnect", "rrtstar"] = "rrtconnect"
+    """avoid: OMPL planner (RRT* as in the paper, or RRTConnect); the path is simplified."""
+    rule: Literal["both", "min", "sum"] = "both"
+    """avoid: collision rule: 'min' (min SDF over the obstacle points <= margin), 'sum' (the
+    paper's: sum of SDF <= tau) or both."""
+    margin_m: float = 0.02
+    """avoid: safety margin of the min rule, metres."""
+    tau: float | None = None
+    """avoid: threshold of the sum rule (sum of SDF over the obstacle points, metres); default
+    calibrated on the model."""
+    time_limit_s: float = 2.0
+    """avoid: seconds per plan (goal search + planning)."""
+
+    @property
+    def rules(self) -> tuple[str, ...]:
+        return ("min", "sum") if self.rule == "both" else (self.rule,)
+
+
+#: The planning tasks, as ``selfmodel task KIND`` names them.
+TASK_KINDS = ("touch-any", "touch-ee", "avoid")
+
+
+def task_files(out: str | Path, kind: str, n: int, seed: int) -> tuple[Path, Path]:
+    """Where :func:`run_task` writes a result: ``OUT/KIND-nN-sS.json`` and ``.md``."""
+    stem = f"{kind}-n{n}-s{seed}"
+    return Path(out) / f"{stem}.json", Path(out) / f"{stem}.md"
+
+
+def run_task(subject: Subject, kind: str, out: str | Path, n: int = 100, seed: int = 0,
+             options: TouchOptions = TouchOptions(), avoid_options: AvoidOptions = AvoidOptions(), *,
+             overwrite: bool = False, progress: bool = False) -> tuple[dict, tuple[Path, Path]]:
+    """Run the task ``kind`` (one of :data:`TASK_KINDS`) on ``n`` seeded problems through the
+    subject and write the result (JSON) and its table (:func:`markdown`) to :func:`task_files`;
+    existing files are refused (before any work) unless ``overwrite``. Returns the result and
+    the two paths."""
+    if kind not in TASK_KINDS:
+        raise SelfModelError(f"unknown task {kind!r}; tasks: {', '.join(TASK_KINDS)}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise SelfModelError(f"--n must be at least 1; got {n}")
+    files = task_files(out, kind, n, seed)
+    for f in files:
+        if f.exists() and not overwrite:
+            raise SelfModelError(f"output file exists: {f} (use --overwrite)")
+    if kind == "touch-any":
+        res = run_touch_any(subject, n, seed, options, progress=progress)
+    elif kind == "touch-ee":
+        res = run_touch_ee(subject, n, seed, options, progress=progress)
+    else:
+        a = avoid_options
+        res = run_avoid(subject, n, seed, options, rules=a.rules, planner=a.planner, margin_m=a.margin_m, tau=a.tau,
+                        time_limit_s=a.time_limit_s, progress=progress)
+    try:
+        Path(out).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
+    atomic_write_bytes(files[0], json.dumps(res, indent=1).encode())
+    atomic_write_bytes(files[1], markdown(res).encode())
+    return res, files
+
+
 def set_threads(n: int = 1) -> None:
     torch.set_num_threads(n)
 
 
-__all__ = ["PAPER", "PAPER_SWEEP", "SPHERE_RADIUS_M", "Subject", "load_subject", "markdown", "run_avoid",
-           "run_touch_any", "run_touch_ee"]
+__all__ = ["PAPER", "PAPER_SWEEP", "SPHERE_RADIUS_M", "TASK_KINDS", "AvoidOptions", "Subject", "load_subject",
+           "markdown", "oracle_subject", "run_avoid", "run_task", "run_touch_any", "run_touch_ee", "task_files"]

@@ -451,11 +451,47 @@ class AvoidResult:
     plan: PlanResult | None
     seconds: float
     """Goal search + planning."""
+    escape_margin_m: float | None = None
+    """When the self-model put the start pose within the checker's margin: the reduced margin
+    (metres) under which the path's first edge leaves it for a nearby state that has the full
+    margin (the rest of the path keeps the full margin); None when the start was clear."""
 
     def to_dict(self) -> dict:
         return {"status": self.status, "path_rad": None if self.path_rad is None else self.path_rad.tolist(),
                 "goal": self.goal.to_dict(), "plan": None if self.plan is None else self.plan.to_dict(),
-                "seconds": self.seconds}
+                "seconds": self.seconds, "escape_margin_m": self.escape_margin_m}
+
+
+def escape_start(checker: CollisionChecker, q_start, seed: int | None = 0, radii_rad=(0.05, 0.1, 0.2, 0.4, 0.8),
+                 samples: int = 128) -> tuple[np.ndarray, float]:
+    """A nearby state that the checker accepts, reachable from ``q_start`` (which it does not
+    accept: the self-model puts the obstacle within the margin there) by a straight edge on
+    which the body never comes nearer the obstacle than half its clearance at the start.
+    Returns (the state, that reduced margin in metres). Raises SelfModelError when the model
+    believes the start already touches the obstacle, or no such state is found."""
+    import copy
+
+    qs = checker._check(q_start)[0]
+    if checker.rule != "min":
+        raise SelfModelError("the start pose is in collision under the sum rule: give a start the checker accepts")
+    clearance = float(checker._sdf_stats(qs[None])[0][0])
+    if clearance <= 0:
+        raise SelfModelError("the obstacle overlaps the robot at the start pose (per the self-model"
+                             f"{' and its error bound' if checker.use_bound else ''}): no plan can start")
+    relaxed = copy.copy(checker)
+    relaxed.margin_m = 0.5 * clearance
+    rng = np.random.default_rng(seed)
+    for r in radii_rad:
+        cand = np.clip(qs + rng.uniform(-r, r, (samples, checker.dof)), checker.lower, checker.upper)
+        cand = cand[checker.valid(cand)]
+        if not len(cand):
+            continue
+        cand = cand[np.argsort(np.linalg.norm(cand - qs, axis=1), kind="stable")]
+        i = relaxed.first_valid_motion(qs, cand)
+        if i is not None:
+            return cand[i], relaxed.margin_m
+    raise SelfModelError(f"the start pose is within the margin ({checker.margin_m * 1e3:.0f} mm) of the obstacle "
+                         "and no nearby state clears it")
 
 
 def avoid(
@@ -490,15 +526,18 @@ def avoid(
     ``min_goals`` collision-free starts are within ``goal_tolerance_m``."""
     t0 = time.perf_counter()
     qs = home_pose(checker.lower, checker.upper) if q_start is None else checker._check(q_start)[0]
+    escape_m, q_first = None, None
     if not checker.valid(qs)[0]:
-        raise SelfModelError("the obstacle overlaps the robot at the start pose or its base (per the self-model)")
+        # the belief puts the start within the margin: leave it under a reduced margin first
+        q_first, qs = qs, None
+        qs, escape_m = escape_start(checker, q_first, seed)
     topt = touch_options or TouchOptions()
     search = topt if topt.early_stop_m <= 0 else replace(
         topt, early_stop_m=max(topt.early_stop_m, goal_tolerance_m), early_stop_count=max(topt.early_stop_count, int(min_goals)))
     goal = touch(model, center_m, radius_m, ee=ee, lambda_ee=lambda_ee, lambda_sdf=lambda_sdf,
                  options=search, limits=(checker.lower, checker.upper), feasible=checker.valid)
     if goal.status != "touched":
-        return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0)
+        return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0, escape_m)
     # goals: the search's final joint sets that the checker accepts and the model believes
     # touch the sphere: first the tight ones (within goal_tolerance_m), then, if no path reaches
     # them in half the time, every one within the search's tolerance
@@ -526,6 +565,9 @@ def avoid(
             goal.predicted_distance_m = float(goal.candidates_predicted_m[j])
             break
     if pr is None:
-        return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0)
+        return AvoidResult("unreachable", None, goal, None, time.perf_counter() - t0, escape_m)
     status = "proposed" if pr.status == "exact" else pr.status
-    return AvoidResult(status, pr.path_rad, goal, pr, time.perf_counter() - t0)
+    path = pr.path_rad
+    if q_first is not None and path is not None:
+        path = np.concatenate([q_first[None], path])
+    return AvoidResult(status, path, goal, pr, time.perf_counter() - t0, escape_m)

@@ -300,7 +300,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         "normalizer": norm.to_dict(),
         "robot": ds.manifest["robot"],
         "joint_names": list(ds.joint_names),
-        "dataset": {"path": str(ds.path.resolve()), **dataset_fingerprint(ds)},
+        "dataset": {**RunFolder(out).dataset_location(ds.path), **dataset_fingerprint(ds)},
         "split": split,
         "status": {"step": 0, "seconds": 0.0, "done": False},
     }
@@ -348,8 +348,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     if cfg.preset == "fast" and cfg.calibrate_cameras and ds.has_camera_ids:
         cams = rig_cameras(ds)
         if len(cams) > 1:
-            centres = norm.points_to_net(np.array([c.T_world_camera()[:3, 3] for c in cams]))
-            calib_cams = CameraCalibration(centres).to(dev)
+            lo_b, hi_b = ds.bounds_m
+            calib_cams = CameraCalibration(len(cams), norm.points_to_net((np.asarray(lo_b) + np.asarray(hi_b)) / 2)).to(dev)
             groups.append({"params": list(calib_cams.parameters()), "lr_scale": cfg.camera_lr_scale})
     fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
@@ -434,7 +434,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         tensors = {**{f"model.{k}": v for k, v in state.items()}, **{f"optim.{k}": v for k, v in ot.items()}}
         if calib_cams is not None:
             tensors.update({f"calib.{k}": v for k, v in calib_cams.state_dict().items()})
-            record["camera_calibration"] = calib_cams.to_record(norm.distance_to_world(1.0))
+            record["camera_calibration"] = calib_cams.to_record(
+                norm.distance_to_world(1.0), norm.points_to_world(calib_cams.pivot.detach().cpu().numpy()))
         save_tensors(out / CHECKPOINT, tensors, {"step": str(step), "seconds": repr(spent), "optimizer": json.dumps(info)})
         save_tensors(RunFolder(out).weights, state)
         record["status"] = {"step": step, "seconds": spent, "done": False, "prep_seconds": prep_s}
@@ -523,12 +524,14 @@ def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer, kind=None, ca
         pred = model(x, q, cam).float()
     far = t.abs() >= tau
     # near the surface: L1 to the target; far away: only "at least tau, on the right side";
-    # where no camera saw: only "the surface is no farther than the nearest observed point"
+    # where no camera saw: only "between the surface and the nearest observed point", on the
+    # side its normal says (pred in [min(0, t), max(0, t)])
     near_loss = (pred - t).abs()
     far_loss = torch.relu(tau - pred * torch.sign(t))
     loss = torch.where(far, far_loss, near_loss)
     if kind is not None:
-        loss = torch.where(kind == KIND_BOUND, torch.relu(pred.abs() - t.abs()), loss)
+        interval = torch.relu(pred - torch.clamp_min(t, 0)) + torch.relu(torch.clamp_max(t, 0) - pred)
+        loss = torch.where(kind == KIND_BOUND, interval, loss)
     return loss.mean()
 
 

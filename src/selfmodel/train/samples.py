@@ -16,8 +16,10 @@ sign. When the rig's cameras are known, every sample is tested against each came
 count): a sample in front of the observed depth by more than ``free_margin_m`` in some camera
 lies on a ray that camera saw through, so it is outside the body (its target is made
 positive). A sample that no camera saw through and that lies farther than ``unseen_band_m``
-from the cloud is *unknown*: the only thing known there is that the body's surface is no
-farther than the nearest observed point, so the loss asks only ``|sdf| <= |target|``. Each
+from the cloud is *unknown*: what is known there is that the body's surface is no farther than
+the nearest observed point, and (less surely) on which side of that point's surface the sample
+lies, so the loss asks only that the SDF lie between 0 and the target (``[min(0, t), max(0, t)]``)
+instead of equal to it. Each
 part's network is shared by all poses, in the part's own frame, so a side that one pose hides
 is learned from the poses that show it.
 """
@@ -54,7 +56,7 @@ class SampleConfig:
 
 
 #: Sample kinds: a signed target (regressed near the surface, a hinge far away), or an
-#: upper bound only (``|sdf| <= |target|``, where no camera saw).
+#: interval only (the SDF between 0 and the target, where no camera saw).
 KIND_TARGET, KIND_BOUND = 0, 1
 
 

@@ -1,32 +1,30 @@
 """The paper's figures, made with matplotlib (Agg, no display) from the JSON the stages write.
 
-One function per figure; each reads its inputs from a run folder, writes ``PNG`` files
-atomically (default ``RUN/figures/``) and returns their paths, or raises
-:class:`MissingInput` (a :class:`~selfmodel.errors.SelfModelError`) with one line that says
-what was looked for. :func:`make_figures` makes every figure it can and reports the others.
+One function per figure; each reads its inputs from a run folder (the file names of
+:class:`selfmodel.run.RunFolder`, the keys their producers write), writes ``PNG`` files
+atomically (default ``RUN/figures/``) and returns their paths, or raises :class:`MissingInput`
+(a :class:`~selfmodel.errors.SelfModelError`) with one line that says what was looked for. A
+file that is there but is not what its producer writes is a :class:`SelfModelError` naming the
+file and the missing key. :func:`make_figures` makes every figure it can and gives the reason
+for the others. Distances are drawn in millimetres; the paper's numbers
+(:data:`selfmodel.tasks.experiment.PAPER`) are drawn beside ours.
 
 Inputs:
 
-* ``chamfer`` (Fig. 5A): ``RUN/eval.json`` (see :mod:`selfmodel.query.evaluate`): Chamfer-L1
-  of the self-model, the nearest-neighbour and the random baseline, to the true mesh and to
-  the observed cloud (mean +- std over the evaluated poses).
-* ``learning_curves``: ``RUN/metrics.jsonl``: the training loss and every validation metric
-  against the step.
-* ``tasks`` (Fig. 7B): every ``*.json`` under ``RUN/tasks/`` (or ``RUN/task*.json``,
-  ``RUN/*touch*.json``, ``RUN/*avoid*.json``). The planning stage's schema is read by shape,
-  not by name: each object with numeric ``mean`` and ``std`` becomes a bar labelled by its key
-  path (keys that name times are left out), and each list of numbers under a key that names
-  an error or a distance becomes a bar of its mean +- std. The paper's numbers are drawn
-  beside ours where a label says ``initial``, ``random``, ``scratch`` or ``ours``/``model``.
-* ``ee_generalization`` (Fig. 7C): in the same files, per-task records (a list of objects,
-  or an object of equal-length lists) holding a distance to the training set (a key with
-  ``train`` and ``dist``, or ``nearest``) and one or more errors: a scatter of error against
-  that distance per series (e.g. pretrained and scratch) with least-squares lines.
-* ``damage`` (Fig. 8): every ``*.json`` under ``RUN/damage/``, ``RUN/damage*/`` or
-  ``RUN/*damage*.json`` / ``RUN/*diagnos*.json``: the error gap (numbers under keys naming
-  ``intact`` and ``damaged``), inferred against commanded joint angles (keys naming
-  ``inferred`` and ``commanded``) and recovery curves (records or lists with an ``epoch`` key
-  and an error).
+* ``chamfer`` (Fig. 5A): ``RUN/eval.json`` (:func:`selfmodel.query.evaluate.evaluate`):
+  ``summary.{chamfer_true, chamfer_obs, nn_chamfer_*, random_chamfer_*}.{mean, std}``.
+* ``learning_curves``: ``RUN/metrics.jsonl`` (:mod:`selfmodel.train.loop`): ``step``,
+  ``loss`` and the validation errors ``val_*_m``.
+* ``tasks`` (Fig. 7B): ``RUN/tasks/*.json`` of ``selfmodel task``
+  (:mod:`selfmodel.tasks.experiment`), told apart by their ``kind``: touch-any and touch-ee
+  ``summary.<method>.{mean, std}``; avoid ``rules.<rule>.{proposed, collision_free}`` of ``n``.
+* ``ee_generalization`` (Fig. 7C): the touch-ee results' ``rows[].target_to_train_ee_m`` and
+  ``rows[].methods.<method>.error_m``, with the ``generalization_fits``.
+* ``damage`` (Fig. 8): ``RUN-damage/experiment.json`` (``selfmodel damage-experiment``:
+  ``cases[].{damage, diagnosis, recovery}``), ``RUN-damage/diagnosis.json`` (the demo's
+  ``{diagnosis, recorded_damage}``) and ``RUN-damage/*/adapt.json`` (the demo's recovery:
+  ``{damage, curve, intact_m}``): the error gap with the detection threshold, inferred against
+  commanded angles (one colour per joint) and the recovery curve with the intact reference.
 """
 
 from __future__ import annotations
@@ -34,8 +32,7 @@ from __future__ import annotations
 import io
 import json
 import math
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -43,21 +40,20 @@ import numpy as np
 
 from .._io import atomic_write_bytes
 from ..errors import SelfModelError
+from ..robots.damage import Damage
 from ..run import RunFolder
+from ..tasks.experiment import PAPER, TASK_KINDS
 
 FIGURE_NAMES = ("chamfer", "learning_curves", "tasks", "ee_generalization", "damage")
 
-#: The paper's task results (metres, mean +- std over 100 tasks), for the bars beside ours.
-PAPER_TASKS = {
-    "touch-any": {"initial": (0.1045, 0.0082), "random": (0.1413, 0.0108), "ours": (0.0207, 0.0076)},
-    "touch-ee": {"initial": (0.3624, 0.0163), "random": (0.3731, 0.0191), "scratch": (0.2551, 0.0223),
-                 "1.0/0.0": (0.0647, 0.0164), "0.9/0.1": (0.0284, 0.0098), "0.8/0.2": (0.0274, 0.0070),
-                 "0.5/0.5": (0.0304, 0.0087), "0.2/0.8": (0.0410, 0.0110), "ours": (0.0274, 0.0070)},
-}
+OURS_COLOR = "#e8892f"
+PAPER_COLOR = "#bbbbbb"
+INTACT_COLOR = "#6f8fbf"
+DAMAGED_COLOR = "#d62728"
 
 
 class MissingInput(SelfModelError):
-    """A figure's input JSON is absent or holds nothing it can draw."""
+    """A figure's input is absent or holds nothing it can draw."""
 
 
 @dataclass
@@ -67,6 +63,8 @@ class FigureResult:
     """The PNG files written (empty when skipped)."""
     reason: str = ""
     """Why nothing was written (empty on success)."""
+    input_missing: bool = False
+    """Nothing was written because an input is absent (:class:`MissingInput`), not malformed."""
 
 
 # ----------------------------------------------------------------------------------------
@@ -81,7 +79,10 @@ def _plt():
 
 def _save(fig, path: Path) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SelfModelError(f"cannot create {path.parent}: {e.strerror or e}") from None
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     _plt().close(fig)
@@ -98,7 +99,8 @@ def _check_run(run_dir) -> Path:
     return run_dir
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: Path) -> Any:
+    """A stage's JSON file (an unreadable or invalid file is one SelfModelError line)."""
     try:
         return json.loads(Path(path).read_text())
     except json.JSONDecodeError as e:
@@ -107,60 +109,32 @@ def _read_json(path: Path) -> Any:
         raise SelfModelError(f"cannot read {path}: {e.strerror or e}") from None
 
 
+def field_of(obj: Any, path: Path, *keys: str | int) -> Any:
+    """``obj[k0][k1]...``; a missing key is a SelfModelError naming the file and the key."""
+    cur = obj
+    for i, k in enumerate(keys):
+        try:
+            cur = cur[k]
+        except (KeyError, IndexError, TypeError):
+            where = ".".join(str(x) for x in keys[: i + 1])
+            raise SelfModelError(f"{path} has no {where}: it is not what its stage writes") from None
+    return cur
+
+
 def _num(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _nums(x) -> bool:
-    return isinstance(x, list) and len(x) > 0 and all(_num(v) for v in x)
+def _mm(x) -> float:
+    return 1e3 * float(x) if _num(x) else float("nan")
 
 
-def _walk(obj: Any, path: tuple[str, ...] = ()) -> Iterable[tuple[tuple[str, ...], Any]]:
-    """Every (key path, value) in a JSON tree, parents before children."""
-    yield path, obj
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _walk(v, path + (str(k),))
-    elif isinstance(obj, list) and obj and all(isinstance(v, dict) for v in obj) and len(obj) <= 64:
-        for i, v in enumerate(obj):
-            label = next((str(v[k]) for k in ("name", "method", "case", "label", "model") if k in v and isinstance(v[k], str)), str(i))
-            yield from _walk(v, path + (label,))
+def _style(ax) -> None:
+    ax.spines[["top", "right"]].set_visible(False)
 
 
-def find_json(run_dir: Path, folders: Iterable[str], patterns: Iterable[str]) -> list[Path]:
-    """JSON files in ``RUN/<folder>/**`` (folders may be globs) and ``RUN/<pattern>``."""
-    run_dir = Path(run_dir)
-    found: list[Path] = []
-    for f in folders:
-        for d in sorted(run_dir.glob(f)):
-            if d.is_dir():
-                found.extend(sorted(d.rglob("*.json")))
-    for p in patterns:
-        found.extend(sorted(run_dir.glob(p)))
-    out, seen = [], set()
-    for p in found:
-        if p.is_file() and p.name not in (RunFolder.RECORD, RunFolder.EVAL_JSON, "dataset.json", "split.json") and p not in seen:
-            seen.add(p)
-            out.append(p)
-    return out
-
-
-TASK_FOLDERS = ("tasks", "task")
-TASK_PATTERNS = ("task*.json", "*touch*.json", "*avoid*.json", "*ee_head*.json", "*ee-head*.json")
-DAMAGE_FOLDERS = ("damage", "damage*", "*-damage", "diagnos*")
-DAMAGE_PATTERNS = ("*damage*.json", "*diagnos*.json", "*adapt*.json", "*recover*.json")
-
-
-def damage_files(run_dir: Path) -> list[Path]:
-    """Damage JSON of a run: inside it, ``experiment.json`` etc. of the sibling ``RUN-damage``
-    folder that ``selfmodel damage-experiment`` writes by default, and the ``adapt.json`` of runs
-    adapted into its subfolders (the demo's)."""
-    run_dir = Path(run_dir)
-    files = find_json(run_dir, DAMAGE_FOLDERS, DAMAGE_PATTERNS)
-    sib = RunFolder(run_dir).damage
-    if sib.is_dir():
-        files += [p for p in sorted(sib.glob("*.json")) + sorted(sib.glob(f"*/{RunFolder.ADAPT}")) if p not in files]
-    return files
+def _out(run_dir: Path, out_dir) -> Path:
+    return Path(out_dir) if out_dir is not None else RunFolder(run_dir).figures
 
 
 # ----------------------------------------------------------------------------------------
@@ -173,46 +147,41 @@ def chamfer_figure(run_dir, out_dir=None) -> list[Path]:
     p = RunFolder(run_dir).eval_json
     if not p.exists():
         raise MissingInput(f"no {p} (run `selfmodel eval --run {run_dir}` first)")
-    ev = _read_json(p)
-    s = ev.get("summary") if isinstance(ev, dict) else None
-    if not isinstance(s, dict):
-        raise MissingInput(f"{p} has no 'summary'")
-    methods = [("self-model", ""), ("nearest neighbour", "nn_"), ("random", "random_")]
+    ev = read_json(p)
+    methods = [("self-model", ""), ("nearest neighbour", "nn_"), ("random training pose", "random_")]
     targets = [("true mesh", "chamfer_true"), ("observed cloud", "chamfer_obs")]
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     width = 0.38
-    any_bar = False
     for j, (tname, key) in enumerate(targets):
-        means, stds = [], []
-        for _, pre in methods:
-            v = s.get(pre + key, {})
-            means.append(1e3 * v.get("mean", np.nan) if isinstance(v, dict) else np.nan)
-            stds.append(1e3 * v.get("std", 0.0) if isinstance(v, dict) else 0.0)
-        if np.all(np.isnan(means)):
-            continue
-        any_bar = True
+        means = [_mm(field_of(ev, p, "summary", pre + key, "mean")) for _, pre in methods]
+        stds = [_mm(field_of(ev, p, "summary", pre + key, "std")) for _, pre in methods]
         x = np.arange(len(methods)) + (j - 0.5) * width
         bars = ax.bar(x, means, width, yerr=stds, capsize=3, label=f"to the {tname}",
-                      color=("#e8892f" if j == 0 else "#6f8fbf"))
+                      color=(OURS_COLOR if j == 0 else INTACT_COLOR))
         for b, m in zip(bars, means):
             if np.isfinite(m):
                 ax.annotate(f"{m:.1f}", (b.get_x() + b.get_width() / 2, m), ha="center", va="bottom", fontsize=8,
                             xytext=(0, 2), textcoords="offset points")
-    if not any_bar:
-        raise MissingInput(f"{p} holds no Chamfer metrics (chamfer_true, nn_chamfer_true, ...)")
     ax.set_xticks(np.arange(len(methods)), [m for m, _ in methods])
     ax.set_ylabel("Chamfer-L1 (mm)")
-    n = len(ev.get("poses", []))
-    ax.set_title(f"Belief vs baselines on {n} {ev.get('split', 'test')} poses ({ev.get('preset', '?')})")
+    n = len(field_of(ev, p, "poses"))
+    ax.set_title(f"Belief vs baselines on {n} {ev.get('split', 'test')} poses ({ev.get('preset', '?')} preset)")
     ax.legend(frameon=False)
-    ax.spines[["top", "right"]].set_visible(False)
-    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "chamfer.png")]
+    _style(ax)
+    return [_save(fig, _out(run_dir, out_dir) / "chamfer.png")]
 
 
 # ----------------------------------------------------------------------------------------
 # learning curves
 # ----------------------------------------------------------------------------------------
+#: Readable names of the validation metrics :func:`selfmodel.train.loop.validate` writes.
+METRIC_LABELS = {
+    "val_surface_abs_m": "|SDF| at the observed surface",
+    "val_near_err_m": "SDF error within 1 cm of the surface",
+}
+
+
 def read_metrics(run_dir) -> list[dict]:
     run_dir = _check_run(run_dir)
     p = RunFolder(run_dir).metrics
@@ -235,298 +204,404 @@ def read_metrics(run_dir) -> list[dict]:
 
 
 def learning_curves_figure(run_dir, out_dir=None) -> list[Path]:
-    """Training loss and the validation metrics (mm) against the step, from ``RUN/metrics.jsonl``."""
+    """Training loss and the validation errors (mm) against the step, from ``RUN/metrics.jsonl``."""
     run_dir = _check_run(run_dir)
     rows = read_metrics(run_dir)
-    keys = sorted({k for r in rows for k, v in r.items() if _num(v) and k not in ("step", "seconds", "loss")})
+    keys = [k for k in METRIC_LABELS if any(_num(r.get(k)) for r in rows)]
+    keys += sorted({k for r in rows for k, v in r.items()
+                    if k.startswith("val_") and k.endswith("_m") and _num(v) and k not in METRIC_LABELS})
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4))
     step = np.array([r["step"] for r in rows], float)
-    loss = np.array([r.get("loss", np.nan) if _num(r.get("loss")) else np.nan for r in rows], float)
+    loss = np.array([r["loss"] if _num(r.get("loss")) else np.nan for r in rows], float)
     ax = axes[0]
     ax.plot(step, loss, "o-", ms=3, color="#444")
     if np.isfinite(loss).any() and np.nanmin(loss) > 0:
         ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("training loss (EMA)")
+    ax.set_ylabel("training loss (moving average)")
     ax.set_title("loss")
     ax = axes[1]
     for k in keys:
-        y = np.array([r.get(k, np.nan) if _num(r.get(k)) else np.nan for r in rows], float)
-        scale, unit = (1e3, " (mm)") if k.endswith("_m") else (1.0, "")
-        ax.plot(step, y * scale, "o-", ms=3, label=k + unit)
+        y = np.array([_mm(r.get(k)) for r in rows], float)
+        ax.plot(step, y, "o-", ms=3, label=METRIC_LABELS.get(k, k[4:-2].replace("_", " ")))
     ax.set_xlabel("step")
+    ax.set_ylabel("error on validation poses (mm)")
     ax.set_title("validation")
     if keys:
         ax.legend(frameon=False, fontsize=8)
     else:
         ax.text(0.5, 0.5, "no validation metrics", ha="center", va="center", transform=ax.transAxes)
     for a in axes:
-        a.spines[["top", "right"]].set_visible(False)
+        _style(a)
     fig.suptitle(f"Learning curves of {run_dir.name}")
-    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "learning_curves.png")]
+    return [_save(fig, _out(run_dir, out_dir) / "learning_curves.png")]
 
 
 # ----------------------------------------------------------------------------------------
 # Fig. 7B: task bars
 # ----------------------------------------------------------------------------------------
-_TIME_RE = re.compile(r"time|second|_s$|per_s|duration|iter", re.I)
-_ERR_RE = re.compile(r"err|dist|chamfer", re.I)
+def task_results(run_dir) -> list[tuple[Path, dict]]:
+    """The results of ``selfmodel task`` in ``RUN/tasks/``: (file, record) pairs, by kind in
+    the paper's order (touch-any, touch-ee, avoid), then by file name. JSON files there with
+    another ``kind`` (or none) are not task results and are left out."""
+    folder = RunFolder(_check_run(run_dir)).tasks
+    found = []
+    for f in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        rec = read_json(f)
+        if isinstance(rec, dict) and rec.get("kind") in TASK_KINDS:
+            found.append((f, rec))
+    return sorted(found, key=lambda fr: (TASK_KINDS.index(fr[1]["kind"]), fr[0].name))
 
 
-def task_bars(obj: Any) -> list[tuple[str, float, float]]:
-    """(label, mean, std) of every ``{"mean", "std"}`` object and every error/distance list
-    in a tasks JSON tree (times left out)."""
-    out = []
-    for path, v in _walk(obj):
-        if not path:
-            continue
-        label = " / ".join(p for p in path if p not in ("summary", "results", "stats", "metrics"))
-        if _TIME_RE.search(label):
-            continue
-        if isinstance(v, dict) and _num(v.get("mean")) and _num(v.get("std", 0.0)):
-            out.append((label, float(v["mean"]), float(v.get("std", 0.0))))
-        elif _nums(v) and _ERR_RE.search(path[-1]) and len(v) >= 2 and not re.search(r"train|nearest", path[-1], re.I):
-            a = np.asarray(v, float)
-            out.append((label, float(a.mean()), float(a.std())))
+def _paper_ee_key(name: str) -> str:
+    """The paper's key (``0.8/0.2``) of a touch-ee method named by the sweep (``0.8/0.2``,
+    ``1/0``), or the name itself (``scratch``)."""
+    try:
+        a, b = (float(x) for x in name.split("/"))
+    except ValueError:
+        return name
+    return f"{a:.1f}/{b:.1f}"
+
+
+def touch_bars(rec: dict, path: Path) -> list[tuple[str, float, float, tuple[float, float] | None]]:
+    """(label, mean, std, paper (mean, std) or None) in metres of a touch-any or touch-ee
+    result: the initial pose, a random trial, then the self-model (touch-ee: the scratch
+    network and each lambda_EE/lambda_SDF of the sweep)."""
+    kind = field_of(rec, path, "kind")
+    S = field_of(rec, path, "summary")
+    P = PAPER["any" if kind == "touch-any" else "ee"]
+
+    def bar(label, key, pkey):
+        st = field_of(S, path, key)
+        return (label, field_of(st, path, "mean"), field_of(st, path, "std"), P.get(pkey))
+
+    out = [bar("initial pose", "initial", "initial"), bar("random trial", "random", "random")]
+    if kind == "touch-any":
+        out.append(bar("self-model", "ours", "ours"))
+        return out
+    if "scratch" in S:
+        out.append(bar("scratch EE network", "scratch", "scratch"))
+    for a, b in field_of(rec, path, "sweep"):
+        key = f"{a:g}/{b:g}"
+        out.append(bar(f"self-model, λEE/λSDF {a:g}/{b:g}", key, _paper_ee_key(key)))
     return out
 
 
-def _paper_value(task: str, label: str) -> tuple[float, float] | None:
-    key = "touch-ee" if re.search(r"ee|end", task, re.I) and not re.search(r"any", task, re.I) else (
-        "touch-any" if re.search(r"any", task, re.I) else None)
-    if key is None:
-        return None
-    last = label.lower()
-    for name, val in PAPER_TASKS[key].items():
-        if name == "ours" and re.search(r"\bours\b|model|self|learned|oracle|fast|paper", last) and not re.search(
-                r"initial|random|scratch", last):
-            return val
-        if name != "ours" and name in last:
-            return val
-    return None
+def _touch_figure(path: Path, rec: dict, out: Path) -> Path:
+    bars = touch_bars(rec, path)
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.75 * len(bars) + 2.5), 3.9))
+    x = np.arange(len(bars))
+    ax.bar(x - 0.2, [_mm(b[1]) for b in bars], 0.4, yerr=[_mm(b[2]) for b in bars], capsize=3, color=OURS_COLOR,
+           label="ours")
+    if any(b[3] is not None for b in bars):
+        ax.bar(x + 0.2, [_mm(b[3][0]) if b[3] else np.nan for b in bars], 0.4,
+               yerr=[_mm(b[3][1]) if b[3] else 0.0 for b in bars], capsize=3, color=PAPER_COLOR, hatch="//",
+               label="paper (Chen et al. 2022)")
+    ax.set_xticks(x, [b[0] for b in bars], rotation=25, ha="right", fontsize=8)
+    what = "any part of the body" if rec["kind"] == "touch-any" else "the end effector"
+    ax.set_ylabel("distance to the sphere (mm)")
+    ax.set_title(f"Touch a sphere with {what}: {rec.get('n', '?')} tasks, true distances")
+    ax.legend(frameon=False)
+    _style(ax)
+    return _save(fig, out / f"task_{path.stem}.png")
+
+
+def avoid_rows(rec: dict, path: Path) -> list[tuple[str, int, int, int]]:
+    """(rule in words, proposed, collision-free when executed, tasks) per collision rule of an
+    avoid result."""
+    n = int(field_of(rec, path, "n"))
+    out = []
+    for rule, R in field_of(rec, path, "rules").items():
+        c = field_of(R, path, "checker")
+        if rule == "min":
+            margin = c.get("margin_m")
+            words = "min SDF > margin" + (f" ({_mm(margin):.0f} mm)" if _num(margin) else "")
+            if c.get("use_bound") or c.get("margin") == "bound":
+                words = "min SDF > error bound"
+        else:
+            words = "sum of SDF > τ (the paper's)"
+        out.append((words, int(field_of(R, path, "proposed")), int(field_of(R, path, "collision_free")), n))
+    return out
+
+
+def _avoid_figure(path: Path, rec: dict, out: Path) -> Path:
+    rows = avoid_rows(rec, path)
+    P = PAPER["avoid"]
+    labels = [r[0] for r in rows] + ["paper (Chen et al. 2022)"]
+    proposed = [100.0 * r[1] / r[3] for r in rows] + [float(P["proposed"])]
+    free = [100.0 * r[2] / r[1] if r[1] else np.nan for r in rows] + [100.0 * P["collision_free"] / P["proposed"]]
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(labels) + 2.0), 3.9))
+    x = np.arange(len(labels))
+    ax.bar(x - 0.2, proposed, 0.4, color=OURS_COLOR, label="trajectories proposed (% of tasks)")
+    ax.bar(x + 0.2, free, 0.4, color=INTACT_COLOR, label="collision-free when executed (% of proposed)")
+    ax.bar(x[-1:] - 0.2, proposed[-1:], 0.4, color="none", hatch="//", edgecolor="#666")
+    ax.bar(x[-1:] + 0.2, free[-1:], 0.4, color="none", hatch="//", edgecolor="#666")
+    counts = [(r[1], r[3], r[2], r[1]) for r in rows] + [(P["proposed"], 100, P["collision_free"], P["proposed"])]
+    for k, (a, n, b, m) in enumerate(counts):
+        ax.annotate(f"{a}/{n}", (x[k] - 0.2, proposed[k]), ha="center", va="bottom", fontsize=7, xytext=(0, 2),
+                    textcoords="offset points")
+        ax.annotate(f"{b}/{m}", (x[k] + 0.2, free[k] if np.isfinite(free[k]) else 0.0), ha="center", va="bottom",
+                    fontsize=7, xytext=(0, 2), textcoords="offset points")
+    ax.set_xticks(x, labels, rotation=15, ha="right", fontsize=8)
+    ax.set_ylim(0, 135)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("%")
+    ax.set_title(f"Touch with the end effector around the obstacle: {rec['n']} tasks")
+    ax.legend(frameon=False, fontsize=8, loc="upper left", ncols=2)
+    _style(ax)
+    return _save(fig, out / f"task_{path.stem}.png")
 
 
 def tasks_figure(run_dir, out_dir=None) -> list[Path]:
-    """One bar chart per tasks JSON file (Fig. 7B), the paper's numbers beside ours."""
+    """One chart per task result (Fig. 7B), the paper's numbers beside ours."""
     run_dir = _check_run(run_dir)
-    files = find_json(run_dir, TASK_FOLDERS, TASK_PATTERNS)
-    if not files:
-        raise MissingInput(f"no task results in {run_dir} (looked for tasks/*.json, task*.json, *touch*.json, "
-                           f"*avoid*.json; run `selfmodel task ...` first)")
-    plt = _plt()
-    paths = []
-    for f in files:
-        try:
-            bars = task_bars(_read_json(f))
-        except SelfModelError:
-            continue
-        bars = [b for b in bars if np.isfinite(b[1])][:24]
-        if not bars:
-            continue
-        task = f.stem
-        fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(bars) + 2.5), 3.8))
-        x = np.arange(len(bars))
-        means = np.array([b[1] for b in bars]) * 100
-        stds = np.array([b[2] for b in bars]) * 100
-        ax.bar(x - 0.2, means, 0.4, yerr=stds, capsize=3, color="#e8892f", label="ours")
-        paper = [_paper_value(task, b[0]) for b in bars]
-        if any(p is not None for p in paper):
-            pm = np.array([p[0] * 100 if p else np.nan for p in paper])
-            ps = np.array([p[1] * 100 if p else 0.0 for p in paper])
-            ax.bar(x + 0.2, pm, 0.4, yerr=ps, capsize=3, color="#bbbbbb", hatch="//", label="paper")
-        ax.set_xticks(x, [b[0] for b in bars], rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel("distance (cm)")
-        ax.set_title(f"task: {task}")
-        ax.legend(frameon=False)
-        ax.spines[["top", "right"]].set_visible(False)
-        paths.append(_save(fig, Path(out_dir or RunFolder(run_dir).figures) / f"task_{_slug(task)}.png"))
-    if not paths:
-        raise MissingInput(f"the task files in {run_dir} ({', '.join(p.name for p in files)}) hold no mean/std "
-                           "or error lists to draw")
-    return paths
-
-
-def _slug(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", s).strip("-") or "x"
+    results = task_results(run_dir)
+    if not results:
+        raise MissingInput(f"no task results in {RunFolder(run_dir).tasks} (run `selfmodel task touch-any|touch-ee|avoid "
+                           f"--run {run_dir}` first)")
+    out = _out(run_dir, out_dir)
+    return [(_avoid_figure if rec["kind"] == "avoid" else _touch_figure)(f, rec, out) for f, rec in results]
 
 
 # ----------------------------------------------------------------------------------------
 # Fig. 7C: EE error vs distance to the training set
 # ----------------------------------------------------------------------------------------
-_X_RE = re.compile(r"(train.*dist|dist.*train|to_train|nearest|novelty)", re.I)
+#: The touch-ee methods of Fig. 7C and their labels.
+EE_SERIES = {"0.8/0.2": "self-model EE head (λEE/λSDF 0.8/0.2)", "scratch": "scratch EE network"}
 
 
-def ee_series(obj: Any) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(label, distance to training set, error) series found in a JSON tree."""
+def ee_series(rec: dict, path: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, distance of the target to the nearest training EE point (T,), error (T,)),
+    metres, of the touch-ee methods of :data:`EE_SERIES` that a touch-ee result holds (none
+    when the run had no training EE points to measure against)."""
+    rows = field_of(rec, path, "rows")
+    if not rows or "target_to_train_ee_m" not in rows[0]:
+        return []
+    x = np.array([field_of(r, path, "target_to_train_ee_m") for r in rows], float)
     out = []
-    for path, v in _walk(obj):
-        prefix = " / ".join(path)
-        if isinstance(v, dict):
-            xk = next((k for k, val in v.items() if _X_RE.search(k) and _nums(val)), None)
-            if xk is not None:
-                x = np.asarray(v[xk], float)
-                for k, val in v.items():
-                    if k != xk and _nums(val) and len(val) == len(x) and _ERR_RE.search(k):
-                        out.append(((prefix + " / " if prefix else "") + k, x, np.asarray(val, float)))
-        if isinstance(v, list) and len(v) >= 2 and all(isinstance(r, dict) for r in v):
-            xk = next((k for k in v[0] if _X_RE.search(k)), None)
-            if xk is None:
-                continue
-            if isinstance(v[0].get("methods"), dict):  # selfmodel.tasks: row["methods"][name]["error_m"]
-                for name in v[0]["methods"]:
-                    pairs = [(r.get(xk), r["methods"].get(name, {}).get("error_m")) for r in v
-                             if isinstance(r.get("methods"), dict)]
-                    pairs = [(a, b) for a, b in pairs if _num(a) and _num(b)]
-                    if len(pairs) >= 2:
-                        a = np.asarray(pairs, float)
-                        out.append((name, a[:, 0], a[:, 1]))
-            ykeys = [k for k in v[0] if k != xk and _ERR_RE.search(k) and not _X_RE.search(k)]
-            for yk in ykeys:
-                pairs = [(r.get(xk), r.get(yk)) for r in v if _num(r.get(xk)) and _num(r.get(yk))]
-                if len(pairs) >= 2:
-                    a = np.asarray(pairs, float)
-                    out.append(((prefix + " / " if prefix else "") + yk, a[:, 0], a[:, 1]))
+    for name, label in EE_SERIES.items():
+        if name in rows[0]["methods"]:
+            y = np.array([field_of(r, path, "methods", name, "error_m") for r in rows], float)
+            out.append((label, x, y))
     return out
 
 
 def ee_generalization_figure(run_dir, out_dir=None) -> list[Path]:
     """EE error vs distance to the nearest training EE position, with linear fits (Fig. 7C)."""
     run_dir = _check_run(run_dir)
-    files = find_json(run_dir, TASK_FOLDERS, TASK_PATTERNS)
-    series = []
-    for f in files:
-        try:
-            series += [(f"{f.stem}: {lab}", x, y) for lab, x, y in ee_series(_read_json(f))]
-        except SelfModelError:
-            continue
+    touch_ee = [(f, rec) for f, rec in task_results(run_dir) if rec["kind"] == "touch-ee"]
+    if not touch_ee:
+        raise MissingInput(f"no touch-ee result in {RunFolder(run_dir).tasks} (run `selfmodel task touch-ee "
+                           f"--run {run_dir}`; it needs the EE head of `selfmodel ee-head`)")
+    f, rec = touch_ee[-1]
+    series = ee_series(rec, f)
     if not series:
-        raise MissingInput(f"no per-task EE errors with distances to the training set in {run_dir} "
-                           "(the touch-ee task records them)")
+        raise MissingInput(f"{f} holds no distances of the targets to the training EE points (the run's dataset "
+                           "was not found when the task ran)")
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    colors = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#ff7f0e"]
-    for k, (lab, x, y) in enumerate(series[:6]):
+    colors = [OURS_COLOR, INTACT_COLOR]
+    for k, (lab, x, y) in enumerate(series):
         c = colors[k % len(colors)]
-        ax.scatter(x * 100, y * 100, s=10, color=c, alpha=0.7, label=lab)
+        ax.scatter(x * 1e3, y * 1e3, s=12, color=c, alpha=0.75, label=lab)
         if len(x) >= 2 and np.ptp(x) > 0:
-            a, b = np.polyfit(x * 100, y * 100, 1)
-            xx = np.linspace(x.min() * 100, x.max() * 100, 2)
+            a, b = np.polyfit(x * 1e3, y * 1e3, 1)
+            xx = np.linspace(x.min() * 1e3, x.max() * 1e3, 2)
             ax.plot(xx, a * xx + b, color=c, lw=1.5)
-    ax.set_xlabel("distance of the target to the nearest training EE position (cm)")
-    ax.set_ylabel("EE error (cm)")
-    ax.set_title("Generalization of the end-effector answer")
-    ax.legend(frameon=False, fontsize=7)
-    ax.spines[["top", "right"]].set_visible(False)
-    return [_save(fig, Path(out_dir or RunFolder(run_dir).figures) / "ee_generalization.png")]
+    ax.set_xlabel("distance of the target to the nearest training EE position (mm)")
+    ax.set_ylabel("EE distance to the sphere (mm)")
+    ax.set_title(f"Generalization of the end-effector answer ({len(series[0][1])} tasks, linear fits)")
+    ax.legend(frameon=False, fontsize=8)
+    _style(ax)
+    return [_save(fig, _out(run_dir, out_dir) / "ee_generalization.png")]
 
 
 # ----------------------------------------------------------------------------------------
 # Fig. 8: damage
 # ----------------------------------------------------------------------------------------
-def damage_parts(obj: Any) -> dict[str, list]:
-    """The drawable parts of a damage JSON tree: ``gap`` [(label, intact, damaged)] (metres),
-    ``angles`` [(label, commanded (N,), inferred (N,), shape)] (degrees), ``recovery``
-    [(label, epochs, errors)]. Reads ``selfmodel damage-experiment``'s ``experiment.json``
-    (detection ``errors_m``/``reference_m``, ``commanded_deg``/``inferred_deg``, recovery
-    ``curve``) and other layouts by key names (module docstring)."""
-    gap, angles, rec = [], [], []
-    for path, v in _walk(obj):
-        label = " / ".join(path) or "result"
-        if not isinstance(v, dict):
-            continue
-        ik = next((k for k in v if re.search(r"intact", k, re.I) and _num(v[k])), None)
-        dk = next((k for k in v if re.search(r"damag|current|broken", k, re.I) and _num(v[k])), None)
-        if ik and dk:
-            gap.append((label, float(v[ik]), float(v[dk])))
-        elif _nums(v.get("errors_m")) and _nums(v.get("reference_m")):  # selfmodel.damage's detection record
-            gap.append((label.replace(" / diagnosis / detection", ""), float(np.mean(v["reference_m"])),
-                        float(np.mean(v["errors_m"]))))
-        ck = next((k for k in v if re.search(r"command", k, re.I) and isinstance(v[k], list)), None)
-        nk = next((k for k in v if re.search(r"infer", k, re.I) and isinstance(v[k], list)), None)
-        if ck and nk:
-            try:
-                c, n = np.asarray(v[ck], float), np.asarray(v[nk], float)
-                if c.shape == n.shape and c.size:
-                    if not (ck.endswith("deg") or nk.endswith("deg")):
-                        c, n = np.degrees(c), np.degrees(n)
-                    angles.append((label, c.reshape(-1), n.reshape(-1), c.shape))
-            except (TypeError, ValueError):
-                pass
-        ek = next((k for k in v if re.search(r"^epochs?$", k, re.I) and _nums(v[k])), None)
-        if ek:
-            for k, val in v.items():
-                if k != ek and _nums(val) and len(val) == len(v[ek]):
-                    rec.append((f"{label} / {k}", np.asarray(v[ek], float), np.asarray(val, float)))
-        for k, val in v.items():
-            if isinstance(val, list) and len(val) >= 2 and all(isinstance(r, dict) and _num(r.get("epoch")) for r in val):
-                ykeys = [y for y in val[0] if y != "epoch" and _num(val[0][y]) and _ERR_RE.search(y)]
-                for yk in ykeys:
-                    pts = np.asarray([(r["epoch"], r[yk]) for r in val if _num(r.get(yk))], float)
-                    rec.append((f"{label} / {k} / {yk}".strip(" /"), pts[:, 0], pts[:, 1]))
-    return {"gap": gap, "angles": angles, "recovery": rec}
+@dataclass
+class DamageCase:
+    """One damage case as the damage stage recorded it (metres, degrees)."""
+
+    label: str
+    """The damage in words (:meth:`selfmodel.robots.damage.Damage.describe`)."""
+    source: Path
+    """The file it was read from."""
+    errors_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(B,) prediction error of each observation after the damage."""
+    reference_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(B,) the intact robot's error at the same commands (or the intact median)."""
+    threshold_m: float | None = None
+    """The detection threshold."""
+    joint_names: tuple[str, ...] = ()
+    commanded_deg: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    inferred_deg: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """(B, dof) (empty when identification did not run)."""
+    epochs: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    chamfer_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """The recovery curve: mean Chamfer-L1 to the changed robot after each epoch count."""
+    intact_m: float | None = None
+    """The intact model's Chamfer-L1 on the intact robot (the recovery's reference)."""
+
+
+def _damage_label(d: dict | None, path: Path) -> str:
+    try:
+        return Damage.from_dict(d).describe()
+    except SelfModelError as e:
+        raise SelfModelError(f"{path}: {e}") from None
+
+
+def _diagnosed(case: DamageCase, diag: dict, path: Path) -> None:
+    det = field_of(diag, path, "detection")
+    case.errors_m = np.asarray(field_of(det, path, "errors_m"), float)
+    case.reference_m = np.asarray(field_of(det, path, "reference_m"), float)
+    case.threshold_m = float(field_of(det, path, "threshold_m"))
+    case.joint_names = tuple(field_of(diag, path, "joint_names"))
+    case.commanded_deg = np.asarray(field_of(diag, path, "commanded_deg"), float).reshape(-1, len(case.joint_names))
+    inferred = field_of(diag, path, "inferred_deg")
+    case.inferred_deg = np.asarray(inferred, float).reshape(-1, len(case.joint_names)) if inferred else np.zeros((0, 0))
+
+
+def _recovered(case: DamageCase, rec: dict, path: Path) -> None:
+    curve = field_of(rec, path, "curve")
+    case.epochs = np.array([field_of(c, path, "epoch") for c in curve], float)
+    case.chamfer_m = np.array([field_of(c, path, "chamfer_mean_m") for c in curve], float)
+    intact = rec.get("intact_m")
+    case.intact_m = float(intact) if _num(intact) else None
+
+
+def damage_cases(run_dir) -> list[DamageCase]:
+    """The damage cases recorded beside a run (module docstring): those of
+    ``RUN-damage/experiment.json``, then the demo's diagnosis ``RUN-damage/diagnosis.json``
+    joined with the recovery of the same damage in ``RUN-damage/*/adapt.json``."""
+    run = RunFolder(_check_run(run_dir))
+    cases: list[DamageCase] = []
+    p = run.damage_experiment
+    if p.exists():
+        rec = read_json(p)
+        for row in field_of(rec, p, "cases"):
+            c = DamageCase(_damage_label(field_of(row, p, "damage"), p), p)
+            _diagnosed(c, field_of(row, p, "diagnosis"), p)
+            if row.get("recovery"):
+                _recovered(c, row["recovery"], p)
+            cases.append(c)
+    demo: list[tuple[dict | None, DamageCase]] = []
+    p = run.damage_diagnosis
+    if p.exists():
+        rec = read_json(p)
+        dmg = field_of(rec, p, "recorded_damage")
+        label = _damage_label(dmg, p)
+        if label == "intact":  # a recording (or data that records no damage): name the observations
+            label = f"the observations in {Path(str(field_of(rec, p, 'observations'))).name}"
+        c = DamageCase(label, p)
+        _diagnosed(c, field_of(rec, p, "diagnosis"), p)
+        demo.append((dmg, c))
+    for ad in run.adapted_runs():
+        p = RunFolder(ad).adapt
+        rec = read_json(p)
+        dmg = field_of(rec, p, "damage")
+        c = next((c for d, c in demo if d == dmg and not len(c.epochs)), None)
+        if c is None:
+            c = DamageCase(_damage_label(dmg, p), p)
+            demo.append((dmg, c))
+        _recovered(c, rec, p)
+    return cases + [c for _, c in demo]
+
+
+def _gap_figure(cases: list[DamageCase], out: Path) -> Path:
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(cases), figsize=(max(4.6, 3.4 * len(cases)), 3.8), sharey=True, squeeze=False)
+    for ax, c in zip(axes[0], cases):
+        x = np.arange(len(c.errors_m))
+        ax.bar(x - 0.2, c.reference_m * 1e3, 0.4, color=INTACT_COLOR, label="intact robot, same commands")
+        ax.bar(x + 0.2, c.errors_m * 1e3, 0.4, color=DAMAGED_COLOR, label="after the damage")
+        if c.threshold_m is not None:
+            ax.axhline(c.threshold_m * 1e3, color="#222", ls="--", lw=1.2,
+                       label=f"detection threshold ({c.threshold_m * 1e3:.1f} mm)")
+        ax.set_xticks(x, [str(i + 1) for i in x])
+        ax.set_xlabel("observation")
+        ax.set_title(c.label, fontsize=9)
+        ax.legend(frameon=False, fontsize=7)
+        _style(ax)
+    axes[0][0].set_ylabel("prediction error (mm)")
+    fig.suptitle("Damage detection: the prediction error at the commanded joints")
+    return _save(fig, out / "damage_gap.png")
+
+
+def _angles_figure(cases: list[DamageCase], out: Path) -> Path:
+    from matplotlib.lines import Line2D
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.0, 4.6))
+    joints = list(dict.fromkeys(j for c in cases for j in c.joint_names))
+    cmap = plt.get_cmap("tab10")
+    markers = "osD^v<>"
+    allv = []
+    for k, c in enumerate(cases):
+        for j, name in enumerate(c.joint_names):
+            cd, nd = c.commanded_deg[:, j], c.inferred_deg[:, j]
+            allv += [cd, nd]
+            ax.scatter(cd, nd, s=22, alpha=0.8, color=cmap(joints.index(name) % 10), marker=markers[k % len(markers)])
+    v = np.concatenate(allv)
+    lo, hi = float(v.min()) - 5, float(v.max()) + 5
+    ax.plot([lo, hi], [lo, hi], color="#999", lw=1, ls="--")
+    handles = [Line2D([], [], ls="", marker="o", color=cmap(i % 10), label=n) for i, n in enumerate(joints)]
+    if len(cases) > 1:
+        handles += [Line2D([], [], ls="", marker=markers[k % len(markers)], color="#444", label=c.label)
+                    for k, c in enumerate(cases)]
+    handles.append(Line2D([], [], color="#999", ls="--", label="inferred = commanded"))
+    ax.legend(handles=handles, frameon=False, fontsize=7)
+    ax.set_xlabel("commanded angle (deg)")
+    ax.set_ylabel("inferred angle (deg)")
+    ax.set_title("Identification: inferred vs commanded joint angles" + (f"\n{cases[0].label}" if len(cases) == 1 else ""),
+                 fontsize=10)
+    _style(ax)
+    return _save(fig, out / "damage_angles.png")
+
+
+def _recovery_figure(cases: list[DamageCase], out: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    cmap = plt.get_cmap("tab10")
+    for k, c in enumerate(cases):
+        col = cmap(k % 10)
+        ax.plot(c.epochs, c.chamfer_m * 1e3, "o-", ms=3, color=col, label=f"{c.label}: belief vs the changed robot")
+        if c.intact_m is not None:
+            ax.axhline(c.intact_m * 1e3, color=col, ls="--", lw=1.1,
+                       label=f"intact model on the intact robot ({c.intact_m * 1e3:.1f} mm)")
+    ax.set_xlabel("epochs of training on the new observations")
+    ax.set_ylabel("Chamfer-L1 (mm)")
+    ax.set_ylim(bottom=0)
+    ax.set_title("Recovery: learning the changed body")
+    ax.legend(frameon=False, fontsize=7)
+    _style(ax)
+    return _save(fig, out / "damage_recovery.png")
 
 
 def damage_figure(run_dir, out_dir=None) -> list[Path]:
-    """The damage error gap, inferred vs commanded angles and recovery curves (Fig. 8)."""
+    """The damage error gap with the detection threshold, inferred vs commanded angles and
+    the recovery curves with the intact reference (Fig. 8)."""
     run_dir = _check_run(run_dir)
-    files = damage_files(run_dir)
-    if not files:
-        raise MissingInput(f"no damage results in {run_dir} (looked for damage/*.json, *damage*.json, {run_dir.name}-damage/, "
-                           f"*diagnos*.json; run `selfmodel damage-experiment --run {run_dir}` first)")
-    gap, angles, rec = [], [], []
-    for f in files:
-        try:
-            d = damage_parts(_read_json(f))
-        except SelfModelError:
-            continue
-        gap += [(f"{f.stem}: {a}" if len(files) > 1 else a, b, c) for a, b, c in d["gap"]]
-        angles += [(f"{f.stem}: {a}" if len(files) > 1 else a, *rest) for a, *rest in d["angles"]]
-        rec += [(f"{f.stem}: {a}" if len(files) > 1 else a, b, c) for a, b, c in d["recovery"]]
-    plt = _plt()
-    out = Path(out_dir or RunFolder(run_dir).figures)
+    cases = damage_cases(run_dir)
+    run = RunFolder(run_dir)
+    if not cases:
+        raise MissingInput(f"no damage results beside {run_dir} (looked for {run.damage_experiment}, "
+                           f"{run.damage_diagnosis} and {run.damage}/*/{RunFolder.ADAPT}; run `selfmodel "
+                           f"damage-experiment --run {run_dir}` first)")
+    out = _out(run_dir, out_dir)
     paths = []
+    gap = [c for c in cases if len(c.errors_m)]
     if gap:
-        gap = gap[:12]
-        fig, ax = plt.subplots(figsize=(max(5.0, 0.8 * len(gap) + 2.5), 3.6))
-        x = np.arange(len(gap))
-        ax.bar(x - 0.2, [g[1] * 1e3 for g in gap], 0.4, color="#6f8fbf", label="intact")
-        ax.bar(x + 0.2, [g[2] * 1e3 for g in gap], 0.4, color="#d62728", label="damaged")
-        ax.set_xticks(x, [g[0] for g in gap], rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel("prediction error (mm)")
-        ax.set_title("Damage detection: the error gap")
-        ax.legend(frameon=False)
-        ax.spines[["top", "right"]].set_visible(False)
-        paths.append(_save(fig, out / "damage_gap.png"))
+        paths.append(_gap_figure(gap, out))
+    angles = [c for c in cases if c.inferred_deg.size]
     if angles:
-        fig, ax = plt.subplots(figsize=(4.6, 4.4))
-        allv = []
-        for k, (lab, c, n, shape) in enumerate(angles[:6]):
-            cd, nd = c, n  # degrees already
-            allv += [cd, nd]
-            ax.scatter(cd, nd, s=12, alpha=0.7, label=lab)
-        lim = np.concatenate(allv)
-        lo, hi = float(lim.min()) - 5, float(lim.max()) + 5
-        ax.plot([lo, hi], [lo, hi], color="#999", lw=1, ls="--")
-        ax.set_xlabel("commanded angle (deg)")
-        ax.set_ylabel("inferred angle (deg)")
-        ax.set_title("Identification: inferred vs commanded")
-        ax.legend(frameon=False, fontsize=7)
-        ax.spines[["top", "right"]].set_visible(False)
-        paths.append(_save(fig, out / "damage_angles.png"))
+        paths.append(_angles_figure(angles, out))
+    rec = [c for c in cases if len(c.epochs)]
     if rec:
-        fig, ax = plt.subplots(figsize=(5.6, 3.6))
-        for lab, e, y in rec[:8]:
-            ax.plot(e, y * 1e3, "o-", ms=3, label=lab)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("error (mm)")
-        ax.set_title("Recovery")
-        ax.legend(frameon=False, fontsize=7)
-        ax.spines[["top", "right"]].set_visible(False)
-        paths.append(_save(fig, out / "damage_recovery.png"))
-    if not paths:
-        raise MissingInput(f"the damage files in {run_dir} ({', '.join(p.name for p in files)}) hold no error gap, "
-                           "angles or recovery curve to draw")
+        paths.append(_recovery_figure(rec, out))
     return paths
 
 
@@ -541,7 +616,8 @@ FIGURE_FUNCTIONS: dict[str, Callable[..., list[Path]]] = {
 
 
 def make_figures(run_dir, out_dir=None, names: Iterable[str] | None = None) -> list[FigureResult]:
-    """Every figure (or ``names``) that the run's JSON allows; the others with the reason."""
+    """Every figure (or ``names``) that the run's files allow; the others with the reason
+    (an input that is missing, or one that is not what its stage writes)."""
     run_dir = _check_run(run_dir)
     names = tuple(names) if names else FIGURE_NAMES
     for n in names:
@@ -551,11 +627,12 @@ def make_figures(run_dir, out_dir=None, names: Iterable[str] | None = None) -> l
     for n in names:
         try:
             results.append(FigureResult(n, FIGURE_FUNCTIONS[n](run_dir, out_dir)))
-        except MissingInput as e:
-            results.append(FigureResult(n, [], str(e)))
+        except SelfModelError as e:
+            results.append(FigureResult(n, [], str(e), isinstance(e, MissingInput)))
     return results
 
 
-__all__ = ["FIGURE_NAMES", "PAPER_TASKS", "MissingInput", "FigureResult", "make_figures", "chamfer_figure",
-           "learning_curves_figure", "tasks_figure", "ee_generalization_figure", "damage_figure", "find_json",
-           "task_bars", "ee_series", "damage_parts", "damage_files", "read_metrics"]
+__all__ = ["DamageCase", "EE_SERIES", "FIGURE_NAMES", "FigureResult", "METRIC_LABELS", "MissingInput", "TASK_KINDS",
+           "avoid_rows", "chamfer_figure", "damage_cases", "damage_figure", "ee_generalization_figure", "ee_series",
+           "field_of", "learning_curves_figure", "make_figures", "read_json", "read_metrics", "task_results",
+           "tasks_figure", "touch_bars"]

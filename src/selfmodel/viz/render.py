@@ -17,18 +17,21 @@ The figures this module draws, after the paper:
 * :func:`render_damage`: original belief, updated belief and the true (damaged) body
   (Fig. 8B).
 
-Colours: the belief is orange, the true robot grey-blue, targets green, obstacles red.
+Colours: the belief is orange (violet where its error bound marks it unobserved), the true
+robot grey-blue, targets green, obstacles red.
 """
 
 from __future__ import annotations
 
 import io
+import sys
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from .._io import atomic_write_bytes
 from .._quiet import import_pybullet, quiet_stdout
@@ -42,6 +45,8 @@ UPDATED_RGBA = (0.30, 0.70, 0.35, 1.0)
 TARGET_RGBA = (0.10, 0.75, 0.25, 1.0)
 EE_RGBA = (0.60, 0.15, 0.80, 1.0)
 OBSTACLE_RGBA = (0.85, 0.15, 0.15, 1.0)
+#: Belief surface the model never (or hardly) observed: its error bound is above the mark.
+UNOBSERVED_RGBA = (0.62, 0.40, 0.80, 1.0)
 FLOOR_RGBA = (0.88, 0.88, 0.88, 1.0)
 BACKGROUND_RGB = (255, 255, 255)
 
@@ -336,6 +341,22 @@ def belief_mesh(model, joints_rad, resolution: int = 128):
     return model_mesh(model, np.asarray(joints_rad, dtype=np.float64), resolution)
 
 
+def belief_items(model, mesh, joints_rad, mark_unobserved_m: float | None = None) -> list[Item]:
+    """The belief mesh as scene items: orange, and with ``mark_unobserved_m`` (for a model with
+    an error bound, ``model.has_bound``) its faces whose bound exceeds that many metres (at the
+    mean of their vertices) apart in :data:`UNOBSERVED_RGBA`: surface the rig never showed,
+    such as the base's underside on the floor, which the model can only guess."""
+    if mark_unobserved_m is None or model is None or not model.has_bound:
+        return [Item(mesh, BELIEF_RGBA, "belief")]
+    _, b = model.sdf(np.asarray(mesh.vertices, np.float64), np.asarray(joints_rad, np.float64), return_bound=True)
+    far = np.asarray(b, np.float64)[np.asarray(mesh.faces)].mean(axis=1) > float(mark_unobserved_m)
+    items = []
+    for sel, rgba, label in ((~far, BELIEF_RGBA, "belief"), (far, UNOBSERVED_RGBA, "unobserved")):
+        if sel.any():
+            items.append(Item(mesh.submesh([np.flatnonzero(sel)], append=True), rgba, label))
+    return items
+
+
 def _robot_mesh(robot, q):
     return robot.posed_mesh(np.asarray(q, dtype=np.float64))
 
@@ -362,12 +383,14 @@ def render_belief_vs_true(
     resolution: int = 128,
     belief=None,
     renderer: Renderer | None = None,
+    mark_unobserved_m: float | None = None,
 ) -> np.ndarray:
     """Belief mesh (left) beside the true robot (right), one row per view (Fig. 5B).
 
-    ``model``: a SelfModel (ignored when ``belief``, a precomputed mesh, is given);
-    ``robot``: a :class:`~selfmodel.robots.Robot` for the true body. Both panels of a row share
-    one camera framed on both meshes."""
+    ``model``: a SelfModel (its mesh is not made when ``belief``, a precomputed mesh, is
+    given); ``robot``: a :class:`~selfmodel.robots.Robot` for the true body. Both panels of a
+    row share one camera framed on both meshes. ``mark_unobserved_m``: draw the belief's
+    surface whose error bound exceeds this apart (:func:`belief_items`)."""
     views = _views(views)
     q = np.asarray(joints_rad, dtype=np.float64)
     bmesh = belief if belief is not None else belief_mesh(model, q, resolution)
@@ -377,7 +400,7 @@ def render_belief_vs_true(
         rows = []
         for v in views:
             cam = framing_camera(pts, v, size)
-            a = r.render([Item(bmesh, BELIEF_RGBA)], cam).rgb
+            a = r.render(belief_items(model, bmesh, q, mark_unobserved_m), cam).rgb
             b = r.render([Item(tmesh, TRUE_RGBA)], cam).rgb
             rows.append([label_image(a, f"belief ({v})"), label_image(b, f"true ({v})")])
         return grid(rows)
@@ -394,20 +417,25 @@ def render_interpolation(
     resolution: int = 96,
     with_true: bool = True,
     renderer: Renderer | None = None,
+    progress: bool = False,
+    mark_unobserved_m: float | None = None,
 ) -> np.ndarray:
     """Belief meshes along the straight joint-space path ``q_from -> q_to`` (Fig. 6): one
     column per step; a second row with the true robot when ``with_true`` (and ``robot``).
-    All panels share one camera so the motion reads left to right."""
+    All panels share one camera so the motion reads left to right. ``progress``: a bar of
+    the belief meshes on stderr. ``mark_unobserved_m``: as :func:`render_belief_vs_true`."""
     if steps < 2:
         raise SelfModelError(f"an interpolation needs at least 2 steps; got {steps}")
     q0, q1 = np.asarray(q_from, np.float64), np.asarray(q_to, np.float64)
     qs = [(1 - a) * q0 + a * q1 for a in np.linspace(0.0, 1.0, steps)]
-    beliefs = [belief_mesh(model, q, resolution) for q in qs]
+    beliefs = [belief_mesh(model, q, resolution)
+               for q in tqdm(qs, desc="belief meshes", unit="mesh", disable=not progress, file=sys.stderr)]
     trues = [_robot_mesh(robot, q) for q in qs] if with_true and robot is not None else []
     pts = np.concatenate([m.vertices for m in beliefs + trues])
     cam = framing_camera(pts, _views(view)[0], size)
     with _using(renderer) as r:
-        rows = [[label_image(r.render([Item(m, BELIEF_RGBA)], cam).rgb, f"belief {k}") for k, m in enumerate(beliefs)]]
+        rows = [[label_image(r.render(belief_items(model, m, q, mark_unobserved_m), cam).rgb, f"belief {k}")
+                 for k, (m, q) in enumerate(zip(beliefs, qs))]]
         if trues:
             rows.append([label_image(r.render([Item(m, TRUE_RGBA)], cam).rgb, f"true {k}") for k, m in enumerate(trues)])
         return grid(rows)
@@ -520,8 +548,8 @@ def render_damage(
 
 
 __all__ = [
-    "BELIEF_RGBA", "TRUE_RGBA", "UPDATED_RGBA", "TARGET_RGBA", "EE_RGBA", "OBSTACLE_RGBA", "VIEW_NAMES",
+    "BELIEF_RGBA", "TRUE_RGBA", "UPDATED_RGBA", "TARGET_RGBA", "EE_RGBA", "OBSTACLE_RGBA", "UNOBSERVED_RGBA", "VIEW_NAMES",
     "BACKGROUND", "FLOOR", "Camera", "Item", "RenderResult", "Renderer", "framing_camera", "grid", "label_image",
-    "save_png", "png_bytes", "sphere_mesh", "box_mesh", "belief_mesh", "task_items", "render_belief_vs_true",
+    "save_png", "png_bytes", "sphere_mesh", "box_mesh", "belief_mesh", "belief_items", "task_items", "render_belief_vs_true",
     "render_interpolation", "render_task", "render_damage",
 ]

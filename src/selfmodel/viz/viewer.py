@@ -4,16 +4,19 @@ A viser server, on 127.0.0.1 unless another host is asked for explicitly
 (``allow_remote=True``, the CLI's ``--host``). Open the printed URL in a browser:
 
 * one slider per joint; the **belief mesh** (orange) follows the sliders: each change is
-  meshed with the coarse-to-fine mesher of :mod:`selfmodel.query.meshing`, first at
+  meshed coarse to fine (:meth:`selfmodel.query.SelfModel.mesh`), first at
   ``preview_resolution`` (about a second on 2 CPU cores), then, if the sliders rest, at
   ``resolution``; the panel shows how long each took;
-* toggles for the **true robot** (blue, from the URDF; ground truth the model never saw) and
-  the **observed cloud** (the fused cloud of the dataset pose nearest in joint space; the
+* when the model has an error bound (``model.has_bound``), the belief is coloured by the
+  bound at its vertices (a colour map with the range in mm; a checkbox turns it off);
+* toggles for the **true robot** (blue, from the URDF; ground truth the model never saw: its
+  link meshes are added once and their frames move, :class:`~selfmodel.viz.viewer_scene.TrueBody`)
+  and the **observed cloud** (the fused cloud of the dataset pose nearest in joint space; the
   panel says which pose and how far);
-* a **target sphere** (position and radius) and the tasks of :mod:`selfmodel.tasks` when that
-  package offers them: touch with any part, touch with the end effector (with an EE head),
-  plan around the **obstacle** box; the answer's trajectory plays back through the sliders;
-* the **damage diagnosis** of the run folder's damage JSON, when there is one.
+* a **target sphere** (position and radius) and the tasks of :mod:`selfmodel.tasks`: touch
+  with any part, touch with the end effector (with an EE head), plan around the **obstacle**
+  box (:mod:`selfmodel.viz.viewer_tasks`); the answer's trajectory plays back through the sliders;
+* the **damage diagnosis** beside the run folder, when there is one.
 
 Everything the viewer does with the self-model goes through the
 :class:`~selfmodel.query.SelfModel` interface.
@@ -21,35 +24,31 @@ Everything the viewer does with the self-model goes through the
 
 from __future__ import annotations
 
-import inspect
-import json
+import contextlib
+import io
 import socket
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..errors import SelfModelError
 from ..query.base import SelfModel
-from ..query.learned import LearnedSelfModel
-from ..query.meshing import model_mesh
-from ..query.oracle import DifferentiableOracle
 from ..query.open import open_run
-from ..run import RunFolder
-from ..tasks.ee_head import EEPredictor
-from ..tasks.geometry import Box, box_surface_points
-from ..tasks.planning import CollisionChecker
-from .figures import damage_files
+from ..tasks import Box, EEPredictor, paper_obstacle
+from .viewer_scene import TrueBody, bound_colors, colorbar_image
+from .viewer_tasks import TASKS, TaskOutcome, damage_summary, load_ee_predictor, resample_path, run_task
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 BELIEF_RGB = (237, 140, 51)
-TRUE_RGB = (115, 148, 191)
 CLOUD_RGB = (40, 40, 40)
 TARGET_RGB = (26, 191, 64)
 OBSTACLE_RGB = (217, 38, 38)
+TASK_LABELS = {"touch_any": "touch with any part", "touch_ee": "touch with the end effector",
+               "avoid": "plan around the obstacle"}
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -96,118 +95,30 @@ def _import_viser():
 
 
 # ----------------------------------------------------------------------------------------
-# optional stages, imported lazily
-# ----------------------------------------------------------------------------------------
-def _call_mapped(fn: Callable, values: dict[str, Any]):
-    """Call ``fn`` with the arguments among ``values`` that its signature names; raise
-    SelfModelError when a required one is missing."""
-    sig = inspect.signature(fn)
-    kwargs, args = {}, []
-    for name, p in sig.parameters.items():
-        if name in values:
-            if p.kind == p.POSITIONAL_ONLY:
-                args.append(values[name])
-            else:
-                kwargs[name] = values[name]
-        elif p.default is p.empty and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
-            raise SelfModelError(f"{fn.__module__}.{fn.__name__} needs {name!r}, which the viewer does not have")
-    return fn(*args, **kwargs)
-
-
-def tasks_api() -> tuple[dict[str, Callable], str]:
-    """The task functions :mod:`selfmodel.tasks` offers (touch_any, touch_ee, avoid), and a
-    note about those it does not."""
-    try:
-        import selfmodel.tasks as T
-    except Exception as e:  # ImportError, or a package still being written
-        return {}, f"planning tasks unavailable: selfmodel.tasks cannot be imported ({type(e).__name__})"
-    found = {}
-    subs = []
-    for sub in ("touch", "avoid", "plan", "planning"):
-        try:
-            subs.append(__import__(f"selfmodel.tasks.{sub}", fromlist=["_"]))
-        except Exception:
-            pass
-    for name, aliases in (("touch_any", ("touch_any",)), ("touch_ee", ("touch_ee",)),
-                          ("avoid", ("avoid", "plan_avoid", "touch_ee_avoid", "plan_around"))):
-        for mod in (T, *subs):
-            fn = next((getattr(mod, a) for a in aliases if callable(getattr(mod, a, None))), None)
-            if fn is not None:
-                found[name] = fn
-                break
-    missing = [n for n in ("touch_any", "touch_ee", "avoid") if n not in found]
-    note = f"not offered by selfmodel.tasks yet: {', '.join(missing)}" if missing else ""
-    return found, note
-
-
-def load_ee_predictor(run_dir: Path | None, model: SelfModel) -> EEPredictor | None:
-    """An end-effector predictor (torch (B, dof) -> (B, 3)): for a learned model the run's EE
-    head saved by ``selfmodel ee-head`` (:class:`selfmodel.tasks.ee_head.EEPredictor`), for the
-    differentiable oracle its exact EE point; None when there is neither (or the head does not
-    load)."""
-    if isinstance(model, DifferentiableOracle):
-        return EEPredictor.exact(model)
-    if isinstance(model, LearnedSelfModel) and run_dir is not None and RunFolder(run_dir).ee_head.exists():
-        try:
-            return EEPredictor.from_run(run_dir, model=model, record=model.record)
-        except SelfModelError:
-            return None
-    return None
-
-
-def damage_summary(run_dir: Path | None) -> str:
-    """Markdown of the damage diagnosis found in the run folder's JSON (empty if none)."""
-    if run_dir is None:
-        return ""
-    lines = []
-    for f in damage_files(run_dir)[:4]:
-        try:
-            d = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        texts = []
-
-        def walk(o, depth=0):
-            if depth > 4 or len(texts) >= 6:
-                return
-            if isinstance(o, dict):
-                for k, v in o.items():
-                    if isinstance(v, str) and k in ("diagnosis", "text", "summary", "message", "verdict", "kind"):
-                        texts.append(v)
-                    elif isinstance(v, bool) and k in ("damaged", "detected", "alarm"):
-                        texts.append(f"{k}: {'yes' if v else 'no'}")
-                    else:
-                        walk(v, depth + 1)
-            elif isinstance(o, list):
-                for v in o[:8]:
-                    walk(v, depth + 1)
-
-        walk(d)
-        if texts:
-            lines.append(f"**{f.name}**: " + "; ".join(dict.fromkeys(texts)))
-    return "\n\n".join(lines)
-
-
-# ----------------------------------------------------------------------------------------
 class SelfModelViewer:
     """A viser server showing a self-model's belief.
 
     Args:
         model: any :class:`~selfmodel.query.SelfModel`.
-        robot: the true robot (:class:`~selfmodel.robots.Robot`) for the true-body toggle; None
-            hides it. The sliders span the model's :attr:`~selfmodel.query.SelfModel.joint_limits_rad`.
+        robot: the true robot (:class:`~selfmodel.robots.Robot`) for the true-body toggle and
+            the default obstacle; None hides it. The sliders span the model's
+            :attr:`~selfmodel.query.SelfModel.joint_limits_rad`.
         dataset: a :class:`~selfmodel.data.Dataset` for the observed-cloud toggle, or None.
-        run_dir: the run folder (EE head, damage JSON), or None.
+        run_dir: the run folder (EE head, damage records), or None.
         host, port: where to listen (port 0: any free port; see :attr:`port`).
         allow_remote: needed for a host other than the loopback.
         resolution, preview_resolution: marching-cubes resolutions of the refined and the
             first mesh after a slider change.
         cloud_points: points of the observed cloud shown.
+        initial_joints: the first pose (default all 0, clipped to the limits).
+        ee_predictor: the end-effector predictor of the tasks (default: the run's EE head, or
+            the oracle's exact EE point).
     """
 
-    def __init__(self, model, robot=None, dataset=None, run_dir: Path | None = None, *, host: str = "127.0.0.1",
-                 port: int = 8080, allow_remote: bool = False, resolution: int = 80, preview_resolution: int = 40,
-                 cloud_points: int = 4000, initial_joints=None, verbose: bool = False) -> None:
+    def __init__(self, model: SelfModel, robot=None, dataset=None, run_dir: Path | None = None, *,
+                 host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False, resolution: int = 80,
+                 preview_resolution: int = 40, cloud_points: int = 4000, initial_joints=None,
+                 ee_predictor: EEPredictor | None = None, verbose: bool = False) -> None:
         self.model = model
         self.robot = robot
         self.dataset = dataset
@@ -218,16 +129,31 @@ class SelfModelViewer:
         self.preview_resolution = int(min(preview_resolution, resolution))
         self.cloud_points = int(cloud_points)
         self.verbose = verbose
-        dof = model.dof
         self.q_lower, self.q_upper = model.joint_limits_rad
-        q0 = np.zeros(dof) if initial_joints is None else np.asarray(initial_joints, float).reshape(dof)
+        q0 = np.zeros(model.dof) if initial_joints is None else np.asarray(initial_joints, float).reshape(model.dof)
         self.q = np.clip(q0, self.q_lower, self.q_upper)
+        self.ee_predictor = ee_predictor
+        self.ee_note = ""
+        if ee_predictor is None:
+            try:
+                self.ee_predictor = load_ee_predictor(self.run_dir, model)
+            except SelfModelError as e:
+                self.ee_note = f"the run's EE head does not load: {e}"
         self.server = None
         self.timings: list[MeshTiming] = []
         self.mesh_version = 0
+        self.belief_mesh = None
+        """The belief mesh drawn last (trimesh, world metres)."""
+        self.belief_colors: np.ndarray | None = None
+        """(V, 3) uint8 colours of its vertices by the error bound (None: the model has no bound)."""
+        self.bound_range_m: tuple[float, float] | None = None
+        """(min, max) of the bound over those vertices, metres."""
+        self.true_body: TrueBody | None = None
         self.trajectory: np.ndarray | None = None
         self.last_task: dict | None = None
+        self._cloud_pose: int | None = None
         self._cond = threading.Condition()
+        self._draw_lock = threading.Lock()
         self._pending: np.ndarray | None = None
         self._refine: np.ndarray | None = None
         self._stop = False
@@ -254,9 +180,6 @@ class SelfModelViewer:
         """Start the server and draw the first belief (returns once it is drawn)."""
         viser = _import_viser()
         check_port_free(self.host, self.requested_port)
-        import contextlib
-        import io
-
         with contextlib.redirect_stdout(io.StringIO()) if not self.verbose else contextlib.nullcontext():
             server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=self.verbose)
         self.server = server
@@ -285,9 +208,6 @@ class SelfModelViewer:
             if t is not None and t is not threading.current_thread():
                 t.join(timeout=30)
         if self.server is not None:
-            import contextlib
-            import io
-
             with contextlib.redirect_stdout(io.StringIO()):
                 self.server.stop()
             self.server = None
@@ -321,9 +241,10 @@ class SelfModelViewer:
         s.initial_camera.position = tuple(c + np.array([1.1, -1.1, 0.75]) * ext * 0.75)
         s.scene.add_grid("/floor", width=float(hi[0] - lo[0]), height=float(hi[1] - lo[1]),
                          position=(float(c[0]), float(c[1]), float(lo[2])), cell_size=0.05)
-        self.handles["true"] = None
         self.handles["cloud"] = None
         self.handles["belief"] = None
+        if self.robot is not None:  # its link meshes, once; the sliders move their frames
+            self.true_body = TrueBody(s, self.robot, self.q, visible=False)
 
     def _build_gui(self) -> None:
         s = self.server
@@ -339,13 +260,22 @@ class SelfModelViewer:
             gui["sliders"] = sliders
         with s.gui.add_folder("Show"):
             gui["show_belief"] = s.gui.add_checkbox("belief mesh", True)
+            has_bound = self.model.has_bound
+            gui["show_bound"] = s.gui.add_checkbox(
+                "colour by error bound", has_bound, disabled=not has_bound,
+                hint="the model's bound on |true - predicted| SDF at each vertex" if has_bound
+                else "this model has no error bound")
+            gui["bound_legend"] = s.gui.add_markdown("" if has_bound else "_This model has no error bound._")
+            gui["bound_bar"] = s.gui.add_image(colorbar_image(), label="error bound, low to high", format="png",
+                                               visible=has_bound)
             gui["show_true"] = s.gui.add_checkbox("true robot", False, disabled=self.robot is None,
                                                   hint=None if self.robot else "no robot given")
             gui["show_cloud"] = s.gui.add_checkbox("observed cloud", False, disabled=self.dataset is None,
                                                    hint=None if self.dataset is not None else "no dataset")
             gui["show_belief"].on_update(lambda _e: self._refresh_visibility())
-            gui["show_true"].on_update(lambda _e: self._refresh_extras())
-            gui["show_cloud"].on_update(lambda _e: self._refresh_extras())
+            gui["show_bound"].on_update(lambda _e: self._redraw_belief())
+            gui["show_true"].on_update(lambda _e: self._redraw_extras())
+            gui["show_cloud"].on_update(lambda _e: self._redraw_extras())
             gui["cloud_note"] = s.gui.add_markdown("")
         self._build_task_gui()
         dmg = damage_summary(self.run_dir)
@@ -354,51 +284,62 @@ class SelfModelViewer:
 
     def _damage_note(self) -> str:
         run = self.run_dir or "RUN"
-        return f"_No diagnosis in the run folder: run `selfmodel diagnose --run {run} --data OBS` to make one._"
+        return f"_No diagnosis beside the run folder: run `selfmodel damage-experiment --run {run}` to make one._"
+
+    def default_obstacle(self) -> Box:
+        """The paper's obstacle for the robot (scaled to its bounds), or one over the middle of
+        the scene bounds without a robot."""
+        if self.robot is not None:
+            return paper_obstacle(self.robot)
+        lo, hi = (np.asarray(b, float) for b in self.model.bounds_m)
+        edge = 0.2 * (hi[2] - lo[2]) / 0.84
+        c = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.4 * (hi[2] - lo[2]) / 0.84 + edge / 2)
+        return Box(tuple(float(x) for x in c), (edge, edge, edge))
 
     def _build_task_gui(self) -> None:
         s, gui = self.server, self.gui
         lo, hi = (np.asarray(b, float) for b in self.model.bounds_m)
-        funcs, note = tasks_api()
-        self.task_functions = funcs
-        self.ee_predictor = load_ee_predictor(self.run_dir, self.model) if ("touch_ee" in funcs or "avoid" in funcs) else None
         tgt0 = lo + (hi - lo) * np.array([0.75, 0.5, 0.3])
-        obs_size = 0.2 * (hi[2] - lo[2]) / 0.84
-        obs0 = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.4 * (hi[2] - lo[2]) / 0.84 + obs_size / 2])
+        box = self.default_obstacle()
+        no_ee = self.ee_predictor is None
         with s.gui.add_folder("Tasks"):
             gui["target"] = s.gui.add_vector3("target (m)", tuple(float(x) for x in tgt0), step=0.01)
             gui["radius"] = s.gui.add_number("radius (m)", 0.02, min=0.005, max=0.2, step=0.005)
             gui["show_obstacle"] = s.gui.add_checkbox("obstacle", False)
-            gui["obstacle"] = s.gui.add_vector3("obstacle centre (m)", tuple(float(x) for x in obs0), step=0.01)
-            gui["obstacle_size"] = s.gui.add_number("obstacle size (m)", float(obs_size), min=0.02, max=1.0, step=0.01)
-            gui["touch_any"] = s.gui.add_button("touch with any part", disabled="touch_any" not in funcs)
-            gui["touch_ee"] = s.gui.add_button("touch with the end effector",
-                                               disabled="touch_ee" not in funcs or self.ee_predictor is None)
-            gui["avoid"] = s.gui.add_button("plan around the obstacle",
-                                            disabled="avoid" not in funcs or self.ee_predictor is None)
+            gui["obstacle"] = s.gui.add_vector3("obstacle centre (m)", tuple(float(x) for x in box.center_m), step=0.01)
+            gui["obstacle_size"] = s.gui.add_number("obstacle size (m)", float(box.size_m[0]), min=0.02, max=1.0,
+                                                    step=0.01)
+            gui["margin"] = s.gui.add_number("collision margin (m)", 0.02, min=0.0, max=0.2, step=0.005)
+            gui["margin_bound"] = s.gui.add_checkbox("margin: the error bound", False, disabled=not self.model.has_bound,
+                                                     hint=None if self.model.has_bound else "this model has no error bound")
+            for t in TASKS:
+                gui[t] = s.gui.add_button(TASK_LABELS[t], disabled=t != "touch_any" and no_ee)
             gui["play"] = s.gui.add_button("play the trajectory", disabled=True)
-            notes = [note] if note else []
-            if ("touch_ee" in funcs or "avoid" in funcs) and self.ee_predictor is None:
-                notes.append("touching with the EE and planning need an EE head in the run folder "
-                             "(`selfmodel ee-head --run RUN`)")
-            gui["task_note"] = s.gui.add_markdown("; ".join(f"_{n}_" for n in notes))
+            note = self.ee_note or ("touching with the end effector and planning need the run's EE head "
+                                    "(`selfmodel ee-head --run RUN`)" if no_ee else "")
+            gui["task_note"] = s.gui.add_markdown(f"_{note}_" if note else "")
         for k in ("target", "radius", "show_obstacle", "obstacle", "obstacle_size"):
             gui[k].on_update(lambda _e: self._draw_task_objects())
-        gui["touch_any"].on_click(lambda _e: self._run_task("touch_any"))
-        gui["touch_ee"].on_click(lambda _e: self._run_task("touch_ee"))
-        gui["avoid"].on_click(lambda _e: self._run_task("avoid"))
+        for t in TASKS:
+            gui[t].on_click(lambda _e, t=t: self.run_task(t))
         gui["play"].on_click(lambda _e: self.play())
         self._draw_task_objects()
+
+    def obstacle(self) -> Box:
+        """The obstacle box the panel describes (a cube)."""
+        size = float(self.gui["obstacle_size"].value)
+        return Box(tuple(float(x) for x in self.gui["obstacle"].value), (size, size, size))
 
     def _draw_task_objects(self) -> None:
         s, gui = self.server, self.gui
         c = np.asarray(gui["target"].value, float)
         r = float(gui["radius"].value)
-        self.handles["target"] = s.scene.add_icosphere("/target", radius=r, color=TARGET_RGB, position=tuple(c))
-        size = float(gui["obstacle_size"].value)
-        self.handles["obstacle"] = s.scene.add_box("/obstacle", color=OBSTACLE_RGB, dimensions=(size, size, size),
-                                                   position=tuple(np.asarray(gui["obstacle"].value, float)),
-                                                   opacity=0.6, visible=bool(gui["show_obstacle"].value))
+        box = self.obstacle()
+        with s.atomic():
+            self.handles["target"] = s.scene.add_icosphere("/target", radius=r, color=TARGET_RGB, position=tuple(c))
+            self.handles["obstacle"] = s.scene.add_box("/obstacle", color=OBSTACLE_RGB, dimensions=box.size_m,
+                                                       position=box.center_m, opacity=0.6,
+                                                       visible=bool(gui["show_obstacle"].value))
 
     # ----- joints and meshes --------------------------------------------------------------
     def slider_joints(self) -> np.ndarray:
@@ -461,23 +402,69 @@ class SelfModelViewer:
                     self._cond.notify_all()
 
     def _update_mesh(self, q: np.ndarray, resolution: int) -> None:
-        self.q = np.asarray(q, float)
+        """Mesh the belief at ``q``, colour it by its bound, and draw it with the true body and
+        the cloud at ``q`` in one batch."""
+        q = np.asarray(q, float)
         t0 = time.perf_counter()
         try:
-            mesh = model_mesh(self.model, self.q, resolution)
+            mesh = self.model.mesh(q, resolution)
         except SelfModelError as e:
             mesh = None
             self._set_status(f"belief: {e}")
         dt = time.perf_counter() - t0
-        if mesh is not None:
-            self.handles["belief"] = self.server.scene.add_mesh_simple(
-                "/belief", np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32), color=BELIEF_RGB,
-                visible=bool(self.gui["show_belief"].value))
-            self.timings.append(MeshTiming(resolution, dt, len(mesh.faces)))
-            self.mesh_version += 1
-            self._set_status(f"belief at q = [{', '.join(f'{v:+.2f}' for v in self.q)}] rad: "
-                             f"{len(mesh.faces)} triangles, meshed at {resolution} in {dt:.2f} s")
-        self._refresh_extras()
+        colors, rng = None, None
+        if mesh is not None and self.model.has_bound:
+            colors, lo, hi = bound_colors(self.model, mesh.vertices, q)
+            rng = (lo, hi)
+            if hi - lo < 1e-6:  # one bound everywhere (the exact oracle's 0): nothing to colour
+                colors = None
+        with self._draw_lock, self.server.atomic():
+            self.q = q
+            if mesh is not None:
+                self.belief_mesh, self.belief_colors, self.bound_range_m = mesh, colors, rng
+                self._draw_belief()
+                self.timings.append(MeshTiming(resolution, dt, len(mesh.faces)))
+                self.mesh_version += 1
+                self._set_status(f"belief at q = [{', '.join(f'{v:+.2f}' for v in q)}] rad: "
+                                 f"{len(mesh.faces)} triangles, meshed at {resolution} in {dt:.2f} s")
+            self._refresh_extras()
+
+    def _draw_belief(self) -> None:
+        """(Re)draw :attr:`belief_mesh`: vertex colours by the bound when shown, else plain."""
+        import trimesh
+
+        mesh, gui, s = self.belief_mesh, self.gui, self.server
+        if mesh is None:
+            return
+        visible = bool(gui["show_belief"].value)
+        v = np.asarray(mesh.vertices, np.float32)
+        f = np.asarray(mesh.faces, np.uint32)
+        colored = self.belief_colors is not None and bool(gui["show_bound"].value)
+        if colored:
+            rgba = np.c_[self.belief_colors, np.full(len(v), 255, np.uint8)]
+            self.handles["belief"] = s.scene.add_mesh_trimesh(
+                "/belief", trimesh.Trimesh(v, f, vertex_colors=rgba, process=False), visible=visible)
+        else:
+            self.handles["belief"] = s.scene.add_mesh_simple("/belief", v, f, color=BELIEF_RGB, visible=visible)
+        if self.bound_range_m is not None:
+            lo, hi = self.bound_range_m
+            if self.belief_colors is None:
+                text = f"**error bound**: {1e3 * lo:.1f} mm at every vertex of the belief"
+            elif colored:
+                text = (f"**error bound** at the belief's vertices: {1e3 * lo:.1f} mm (dark violet) to "
+                        f"{1e3 * hi:.1f} mm (yellow)")
+            else:
+                text = f"_error bound ({1e3 * lo:.1f} to {1e3 * hi:.1f} mm) not shown_"
+            gui["bound_legend"].content = text
+        gui["bound_bar"].visible = colored
+
+    def _redraw_belief(self) -> None:
+        with self._draw_lock, self.server.atomic():
+            self._draw_belief()
+
+    def _redraw_extras(self) -> None:
+        with self._draw_lock, self.server.atomic():
+            self._refresh_extras()
 
     def _set_status(self, text: str) -> None:
         if "status" in self.gui:
@@ -488,24 +475,26 @@ class SelfModelViewer:
             self.handles["belief"].visible = bool(self.gui["show_belief"].value)
 
     def _refresh_extras(self) -> None:
-        """Redraw the true robot and the observed cloud at the current joints, if shown."""
+        """Pose the true robot at the current joints and show the nearest observed cloud, if shown."""
         s, gui = self.server, self.gui
         if s is None or "show_true" not in gui:
             return
-        if self.robot is not None and gui["show_true"].value:
-            m = self.robot.posed_mesh(self.q)
-            self.handles["true"] = s.scene.add_mesh_simple(
-                "/true", np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32), color=TRUE_RGB, opacity=0.55)
-        elif self.handles.get("true") is not None:
-            self.handles["true"].visible = False
+        if self.true_body is not None:
+            show = bool(gui["show_true"].value)
+            if show and not np.array_equal(self.true_body.q_rad, self.q):
+                self.true_body.move(self.q)
+            self.true_body.visible = show
         if self.dataset is not None and gui["show_cloud"].value:
             qs = self.dataset.joints_rad
             k = int(np.argmin(np.linalg.norm(qs - self.q, axis=1)))
-            pts = self.dataset[k].points_m
-            if len(pts) > self.cloud_points:
-                pts = pts[np.random.default_rng(k).choice(len(pts), self.cloud_points, replace=False)]
-            self.handles["cloud"] = s.scene.add_point_cloud("/cloud", np.asarray(pts, np.float32), CLOUD_RGB,
-                                                            point_size=0.004)
+            if k != self._cloud_pose or self.handles.get("cloud") is None:
+                pts = self.dataset[k].points_m
+                if len(pts) > self.cloud_points:
+                    pts = pts[np.random.default_rng(k).choice(len(pts), self.cloud_points, replace=False)]
+                self.handles["cloud"] = s.scene.add_point_cloud("/cloud", np.asarray(pts, np.float32), CLOUD_RGB,
+                                                                point_size=0.004)
+                self._cloud_pose = k
+            self.handles["cloud"].visible = True
             gui["cloud_note"].content = (f"observed cloud of dataset pose {k} "
                                          f"(|dq| = {np.linalg.norm(qs[k] - self.q):.2f} rad from the sliders)")
         else:
@@ -514,72 +503,32 @@ class SelfModelViewer:
             gui["cloud_note"].content = ""
 
     # ----- tasks --------------------------------------------------------------------------
-    def _task_values(self) -> dict[str, Any]:
+    def run_task(self, task: str) -> dict:
+        """Run one of :data:`~selfmodel.viz.viewer_tasks.TASKS` on the panel's target (and
+        obstacle) from the current joints and play its trajectory. Returns a summary dict (also
+        :attr:`last_task`); a task that fails says why in the panel and in ``error``."""
         gui = self.gui
-        c = np.asarray(gui["target"].value, float)
-        r = float(gui["radius"].value)
-        size = float(gui["obstacle_size"].value)
-        ctr = np.asarray(gui["obstacle"].value, float)
-        values = {"model": self.model, "center_m": c, "target_m": c, "center": c, "radius_m": r, "radius": r,
-                  "q_start": self.q.copy(), "start_rad": self.q.copy(), "q_start_rad": self.q.copy(),
-                  "robot": self.robot}
-        if self.ee_predictor is not None:
-            values["ee"] = self.ee_predictor
-        box = Box(tuple(map(float, ctr)), (size, size, size))
-        values.update(box=box, obstacle=box)
-        return values
-
-    def _checker(self, values: dict[str, Any]):
-        """The collision checker of :mod:`selfmodel.tasks.planning` for the obstacle box."""
-        return CollisionChecker(self.model, box_surface_points(values["box"]), limits=(self.q_lower, self.q_upper))
-
-    def _run_task(self, name: str) -> dict:
-        """Run a task of :mod:`selfmodel.tasks` on the current target (and obstacle) and play
-        its trajectory. Returns a summary dict (also in :attr:`last_task`)."""
-        fn = self.task_functions.get(name)
-        if fn is None:
-            raise SelfModelError(f"selfmodel.tasks does not offer {name}")
-        self.gui["task_note"].content = f"running {name}..."
-        t0 = time.perf_counter()
+        gui["task_note"].content = f"running {TASK_LABELS.get(task, task)}..."
         try:
-            values = self._task_values()
-            if name == "avoid":
-                if not self.gui["show_obstacle"].value:
-                    self.gui["show_obstacle"].value = True
-                values["checker"] = self._checker(values)
-            res = _call_mapped(fn, values)
-        except Exception as e:
-            self.gui["task_note"].content = f"**{name} failed**: {e}"
-            self.last_task = {"task": name, "error": str(e)}
+            if task == "avoid" and not gui["show_obstacle"].value:
+                gui["show_obstacle"].value = True
+            margin = "bound" if gui["margin_bound"].value else float(gui["margin"].value)
+            out: TaskOutcome = run_task(task, self.model, np.asarray(gui["target"].value, float), float(gui["radius"].value),
+                                        self.q.copy(), ee=self.ee_predictor, obstacle=self.obstacle(), margin_m=margin)
+        except SelfModelError as e:
+            gui["task_note"].content = f"**{TASK_LABELS.get(task, task)} failed**: {e}"
+            self.last_task = {"task": task, "error": str(e)}
             return self.last_task
-        dt = time.perf_counter() - t0
-        q = getattr(res, "q_rad", None)
-        if q is None and getattr(res, "goal", None) is not None:  # the avoid task's answer
-            q = getattr(res.goal, "q_rad", None)
-        q = np.asarray(q if q is not None else np.full(self.model.dof, np.nan), float)
-        path = None
-        for attr in ("path_rad", "trajectory_rad", "trajectory", "path"):
-            v = res.get(attr) if isinstance(res, dict) else getattr(res, attr, None)
-            if v is not None and np.ndim(v) == 2:
-                path = np.asarray(v, float)
-                break
-        if path is None and q.shape == (self.model.dof,) and np.all(np.isfinite(q)):
-            path = np.stack([self.q, q])
-        if path is not None and len(path) < 30:  # resample along the segments for a smooth playback
-            seg = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
-            if seg[-1] > 0:
-                t = np.linspace(0.0, seg[-1], 30)
-                path = np.stack([np.interp(t, seg, path[:, j]) for j in range(path.shape[1])], axis=1)
-        status = res.get("status") if isinstance(res, dict) else getattr(res, "status", "")
-        pred = res.get("predicted_distance_m") if isinstance(res, dict) else getattr(res, "predicted_distance_m", None)
+        path = resample_path(out.path_rad) if out.path_rad is not None else None
         self.trajectory = path
-        self.gui["play"].disabled = path is None
-        msg = f"{name}: {status or 'done'} in {dt:.2f} s"
-        if pred is not None and np.isfinite(pred):
-            msg += f", predicted distance {1e3 * float(pred):.1f} mm"
-        self.gui["task_note"].content = msg
-        self.last_task = {"task": name, "status": status, "seconds": dt, "q_rad": q.tolist(),
-                          "steps": 0 if path is None else len(path)}
+        gui["play"].disabled = path is None
+        msg = f"{TASK_LABELS[task]}: {out.status} in {out.seconds:.2f} s"
+        if np.isfinite(out.predicted_distance_m):
+            msg += f", predicted distance {1e3 * out.predicted_distance_m:.1f} mm"
+        if path is None:
+            msg += " (no trajectory to play)"
+        gui["task_note"].content = msg
+        self.last_task = {**out.to_dict(), "steps": 0 if path is None else len(path)}
         self.play()
         return self.last_task
 
@@ -605,16 +554,18 @@ class SelfModelViewer:
 
 
 def serve_run(run_dir: Path, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
-              resolution: int = 80, preview_resolution: int = 40, oracle: bool = False) -> SelfModelViewer:
+              resolution: int = 80, preview_resolution: int = 40, oracle: bool = False, *,
+              data: str | Path | None = None, device: str = "cpu") -> SelfModelViewer:
     """A started viewer of a run folder's learned model (``oracle``: the exact SDF instead,
     differentiable w.r.t. the joints so that the touch tasks can descend on it), with its robot
     and dataset when they can be found (a URDF or a dataset that moved: no true body, no
-    observed cloud)."""
+    observed cloud; ``data``: the run's dataset at another place). The model computes on
+    ``device``."""
     run_dir = Path(run_dir)
-    model, robot, dataset = open_run(run_dir, oracle=oracle, robot_required=False)
+    model, robot, dataset = open_run(run_dir, oracle=oracle, robot_required=False, data=data, device=device)
     v = SelfModelViewer(model, robot, dataset, run_dir, host=host, port=port, allow_remote=allow_remote,
                         resolution=resolution, preview_resolution=preview_resolution)
     return v.start()
 
 
-__all__ = ["SelfModelViewer", "serve_run", "check_port_free", "check_host", "tasks_api", "damage_summary", "LOOPBACK"]
+__all__ = ["BELIEF_RGB", "LOOPBACK", "SelfModelViewer", "check_host", "check_port_free", "damage_summary", "serve_run"]
