@@ -101,7 +101,7 @@ def run(quick: bool, work: Path) -> dict:
     return measure(work)
 
 
-def measure(work: Path, poses: int = 3000, minutes: float = 15.0, n_eval: int = 10) -> dict:
+def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 10) -> dict:
     import multiprocessing as mp
 
     from selfmodel.query.evaluate import EvalConfig, evaluate

@@ -184,6 +184,8 @@ def test_nested_options_reach_their_configs():
         (["task", "touch-any", "--run", "r", "--oracle"], "not both"),
         (["task", "touch-any", "--oracle", "--n", "0"], "--n must be at least 1; got 0"),
         (["task", "touch-any", "--oracle", "--starts", "0"], "touch option starts must be a positive integer"),
+        (["task", "avoid", "--oracle", "--time-limit-s", "0"], "avoid option time_limit_s must be a positive number"),
+        (["task", "avoid", "--oracle", "--margin-m", "-0.01"], "avoid option margin_m must be a number of metres >= 0"),
         (["demo", "--minutes", "0"], "--minutes must be positive"),
         (["demo", "--tasks", "0"], "--tasks must be at least 1"),
         (["train", "--data", "d", "--out", "r", "--preset", "nosuch"], "invalid choice 'nosuch' for argument '--preset'"),

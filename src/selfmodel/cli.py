@@ -105,11 +105,22 @@ class Collect:
     """Observe the robot after a damage: 'intact', 'stuck:JOINT:DEG' (a broken motor, e.g. stuck:elbow:90) or
     'stick:LENGTH_M:RADIUS_M[:DX,DY,DZ]' (a stick on the end effector, e.g. stick:0.15:0.01). The joints recorded are
     the commanded ones; the scene bounds stay the intact robot's."""
+    ray: str | None = None
+    """Simulate the shards on Ray (pip install "selfmodel[ray]"): --ray alone starts a local instance with --workers
+    CPUs; --ray auto, HOST:PORT or ray://HOST:PORT uses a running cluster (all its CPUs). The same dataset, file for
+    file, as without; selfmodel (and a URDF given by path) must be installed alike on every node."""
 
     def execute(self) -> None:
         from .robots.damage import Damage
         from .data.collect_job import collect_dataset, rig_for
         from .robots import load_robot
+
+        if self.ray is not None:
+            from functools import partial
+
+            from .data.collect_ray import collect_dataset_ray
+
+            collect_dataset = partial(collect_dataset_ray, address=self.ray)  # connects before writing anything
 
         damage = Damage.parse(self.damage)
         robot = load_robot(self.robot, joints=self.joints or None, ee_link=self.ee_link)
@@ -413,6 +424,21 @@ def _train_preset(argv: list[str]) -> str:
     return name if name in PRESETS else "fast"
 
 
+def _ray_alone(argv: list[str]) -> list[str]:
+    """`selfmodel collect ... --ray` without a value (the last argument, or followed by an option)
+    means a local Ray instance: `--ray local`."""
+    if argv[:1] != ["collect"] or "--ray" not in argv:
+        return argv
+    from .data.collect_ray import LOCAL
+
+    out = []
+    for i, a in enumerate(argv):
+        out.append(a)
+        if a == "--ray" and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
+            out.append(LOCAL)
+    return out
+
+
 def _parse(argv: list[str] | None):
     """The subcommand the arguments describe. tyro reports an argument error as a box of 6-9
     lines on stderr and exits 2; here it becomes one :class:`SelfModelError` line, with the
@@ -421,7 +447,7 @@ def _parse(argv: list[str] | None):
     import io
 
     buf = io.StringIO()
-    given = list(sys.argv[1:] if argv is None else argv)
+    given = _ray_alone(list(sys.argv[1:] if argv is None else argv))
     try:
         with contextlib.redirect_stderr(buf):
             args = tyro.cli(commands(_train_preset(given)), args=given, prog="selfmodel",

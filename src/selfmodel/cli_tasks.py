@@ -10,8 +10,8 @@ import tyro
 
 from .errors import SelfModelError
 from .run import RunFolder
-from .tasks.ee_head import EEHeadConfig
-from .tasks.experiment import AvoidOptions
+from .tasks.ee_head import EEHeadConfig, report_text, train_ee_head
+from .tasks.experiment import AvoidOptions, load_subject, markdown, oracle_subject, run_task, set_threads
 from .tasks.touch import TouchOptions
 
 
@@ -60,8 +60,6 @@ class Task:
     """No progress bar."""
 
     def execute(self) -> None:
-        from .tasks.experiment import load_subject, markdown, oracle_subject, run_task, set_threads
-
         if self.oracle == (self.run is not None):
             raise SelfModelError("give --run RUN (a trained self-model) or --oracle (the exact one), not both"
                                  if self.oracle else "give --run RUN (a trained self-model) or --oracle (the exact one)")
@@ -96,8 +94,6 @@ class EEHead:
     """No progress bar."""
 
     def execute(self) -> None:
-        from .tasks.ee_head import report_text, train_ee_head
-
         rep = train_ee_head(self.run, self.scratch, self.config, self.data, device=self.device, progress=not self.quiet)
         print(report_text(rep))
         print(f"saved in {self.run}")

@@ -170,3 +170,16 @@ def test_a_start_within_the_margin_is_left_under_a_reduced_margin(checker):
     # touching the wall at the start cannot be escaped
     with pytest.raises(SelfModelError, match="overlaps the robot at the start pose"):
         escape_start(checker, np.array([-0.1 - R_BALL + 0.01, 0.0]))
+
+
+def test_the_sum_rule_start_escape_uses_the_start_clearance():
+    from selfmodel.tasks.planning import escape_start
+
+    pts = box_surface_points(WALL, 0.02, 0.05)
+    q0 = np.array([-0.1 - R_BALL - 0.01, 0.0])
+    probe = CollisionChecker(BallRobot(), pts, rule="sum", tau=0.0, limits=LIMITS)
+    tau = float(probe._sdf_stats(q0[None])[1][0]) + 0.5  # the start's sum is just under tau: in collision
+    chk = CollisionChecker(BallRobot(), pts, rule="sum", tau=tau, limits=LIMITS, resolution_rad=0.005)
+    assert not chk.valid(q0)[0]
+    q1, margin = escape_start(chk, q0, seed=0)
+    assert chk.valid(q1)[0] and 0 < margin < 0.01

@@ -11,8 +11,9 @@ import multiprocessing as mp
 import shutil
 import signal
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from ..collect.rig import RigConfig
 from ..collect.simulator import Simulator
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
-from ..robots import Robot, RobotSpec
+from ..robots import Robot, RobotSpec, spec_from_record
 from ..robots.damage import Damage
 from ..robots.robot import urdf_sha256
 from .format import (
@@ -140,7 +141,9 @@ _OUT: Path | None = None
 _COUNTER = None
 
 
-def _simulate_range(sim: Simulator, start: int, end: int, counter=None) -> dict[str, np.ndarray]:
+def simulate_range(sim: Simulator, start: int, end: int, counter=None) -> dict[str, np.ndarray]:
+    """Simulate poses [start, end) with ``sim``: the arrays of one shard, as :func:`write_shard` takes them
+    (``counter.value`` grows by one a pose when given)."""
     obs = []
     for i in range(start, end):
         obs.append(sim.sample_and_observe(i))
@@ -168,8 +171,51 @@ def _worker_init(spec_dict: dict, rig_dict: dict, bounds, seed: int, out: str, c
 def _worker_task(rng_range: tuple[int, int]) -> tuple[int, int]:
     assert _SIM is not None and _OUT is not None
     s, e = rng_range
-    write_shard(_OUT, s, _simulate_range(_SIM, s, e, _COUNTER))
+    write_shard(_OUT, s, simulate_range(_SIM, s, e, _COUNTER))
     return s, e
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    """Everything a worker on any machine needs to simulate any pose range of one collection (plain records:
+    picklable, small). A :class:`ShardBackend` receives it."""
+
+    robot: dict
+    """The robot's spec record (``RobotSpec.to_dict``); built-in robots are re-resolved by name where it runs."""
+    urdf_sha256: str
+    """sha256 of the robot's URDF file on the machine that writes the dataset (as in the manifest)."""
+    rig: dict
+    """The rig record (``RigConfig.to_dict``)."""
+    bounds_m: tuple[tuple[float, float, float], tuple[float, float, float]]
+    """Scene bounds, world metres: (min xyz, max xyz)."""
+    seed: int
+    """Seed of the poses and the sensor noise (pose i depends only on it and i)."""
+    damage: dict
+    """The damage record (``Damage.to_dict``; ``{"kind": "intact"}`` for the robot as built)."""
+
+    def simulator(self) -> Simulator:
+        """The simulator of this job in this process; refuses a URDF that differs from the writer's."""
+        spec = spec_from_record(self.robot)
+        try:
+            sha = urdf_sha256(spec.urdf_path)
+        except OSError as e:
+            raise SelfModelError(f"cannot read the robot's URDF {spec.urdf_path} on this machine: {e.strerror or e} "
+                                 "(a robot given by URDF path must be at the same path on every machine)") from None
+        if sha != self.urdf_sha256:
+            raise SelfModelError(f"the robot's URDF {spec.urdf_path} on this machine differs from the one the dataset "
+                                 "records (sha256); install the same selfmodel and URDF on every machine")
+        return make_simulator(Robot(spec), RigConfig.from_dict(self.rig), self.bounds_m, self.seed,
+                              Damage.from_dict(self.damage))
+
+
+class ShardBackend(Protocol):
+    """Where the missing shards of :func:`collect_dataset` are simulated (other than this machine's processes):
+    ``run`` simulates every pose range of ``todo`` (e.g. with :meth:`ShardJob.simulator` and
+    :func:`simulate_range`), writes each with :func:`write_shard` into ``out`` and advances ``bar`` (tqdm) by its
+    poses. It may raise KeyboardInterrupt (finished shards stay) or :class:`SelfModelError`. See
+    :class:`selfmodel.data.collect_ray.RayBackend`."""
+
+    def run(self, job: ShardJob, todo: list[tuple[int, int]], out: Path, bar) -> None: ...
 
 
 class _Counter:
@@ -198,11 +244,14 @@ def collect_dataset(
     shard_size: int = 100,
     progress: bool = True,
     damage=None,
+    backend: ShardBackend | None = None,
 ) -> Dataset:
     """Collect ``poses`` observations of ``robot`` into ``out`` and return the dataset.
 
     ``damage`` (a :class:`selfmodel.robots.damage.Damage`, None: intact) observes the robot
-    after that damage; it is recorded in the manifest (see :mod:`selfmodel.robots.damage`)."""
+    after that damage; it is recorded in the manifest (see :mod:`selfmodel.robots.damage`).
+    ``backend`` (None: ``workers`` processes on this machine) simulates the shards elsewhere, e.g. on a
+    Ray cluster (:func:`selfmodel.data.collect_ray.collect_dataset_ray`); the dataset is the same file for file."""
     out = Path(out)
     if poses < 1:
         raise SelfModelError(f"--poses must be at least 1; got {poses}")
@@ -234,12 +283,16 @@ def collect_dataset(
     bar = _progress(poses, done_before, progress)
     previous_term = _raise_on_sigterm()
     try:
-        if workers == 1 or len(todo) <= 1:
+        if backend is not None:
+            job = ShardJob(robot=robot.spec.to_dict(), urdf_sha256=manifest["urdf_sha256"], rig=rig.to_dict(),
+                           bounds_m=tuple(tuple(map(float, b)) for b in bounds), seed=int(seed), damage=damage.to_dict())
+            backend.run(job, todo, out, bar)
+        elif workers == 1 or len(todo) <= 1:
             sim = make_simulator(robot, rig, bounds, seed, damage)
             counter = _Counter()
             last = 0
             for s, e in todo:
-                write_shard(out, s, _simulate_range(sim, s, e, counter))
+                write_shard(out, s, simulate_range(sim, s, e, counter))
                 bar.update(counter.value - last)
                 last = counter.value
         else:

@@ -9,6 +9,7 @@ in the paper's layout with the paper's numbers beside ours.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -291,17 +292,25 @@ class AvoidOptions:
     """The avoid task's collision check and planner (see :class:`~selfmodel.tasks.planning.CollisionChecker`)."""
 
     planner: Literal["rrtconnect", "rrtstar"] = "rrtconnect"
-    """avoid: OMPL planner (RRT* as in the paper, or RRTConnect); the path is simplified."""
+    """OMPL planner (RRT* as in the paper, or RRTConnect); the path is simplified."""
     rule: Literal["both", "min", "sum"] = "both"
-    """avoid: collision rule: 'min' (min SDF over the obstacle points <= margin), 'sum' (the
+    """Collision rule: 'min' (min SDF over the obstacle points <= margin), 'sum' (the
     paper's: sum of SDF <= tau) or both."""
     margin_m: float = 0.02
-    """avoid: safety margin of the min rule, metres."""
+    """Safety margin of the min rule, metres."""
     tau: float | None = None
-    """avoid: threshold of the sum rule (sum of SDF over the obstacle points, metres); default
+    """Threshold of the sum rule (sum of SDF over the obstacle points, metres); default
     calibrated on the model."""
     time_limit_s: float = 2.0
-    """avoid: seconds per plan (goal search + planning)."""
+    """Seconds per plan (goal search + planning)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.margin_m, (int, float)) and math.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise SelfModelError(f"avoid option margin_m must be a number of metres >= 0; got {self.margin_m!r}")
+        if self.tau is not None and not (isinstance(self.tau, (int, float)) and math.isfinite(self.tau)):
+            raise SelfModelError(f"avoid option tau must be a finite number of metres; got {self.tau!r}")
+        if not (isinstance(self.time_limit_s, (int, float)) and math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
+            raise SelfModelError(f"avoid option time_limit_s must be a positive number of seconds; got {self.time_limit_s!r}")
 
     @property
     def rules(self) -> tuple[str, ...]:

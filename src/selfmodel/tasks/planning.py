@@ -472,14 +472,12 @@ def escape_start(checker: CollisionChecker, q_start, seed: int | None = 0, radii
     import copy
 
     qs = checker._check(q_start)[0]
-    if checker.rule != "min":
-        raise SelfModelError("the start pose is in collision under the sum rule: give a start the checker accepts")
-    clearance = float(checker._sdf_stats(qs[None])[0][0])
+    clearance = float(checker._sdf_stats(qs[None])[0][0])  # the body's distance to the nearest obstacle point
     if clearance <= 0:
         raise SelfModelError("the obstacle overlaps the robot at the start pose (per the self-model"
                              f"{' and its error bound' if checker.use_bound else ''}): no plan can start")
-    relaxed = copy.copy(checker)
-    relaxed.margin_m = 0.5 * clearance
+    relaxed = copy.copy(checker)  # the first edge: judged by the min rule at half the start's clearance
+    relaxed.rule, relaxed.margin_m = "min", 0.5 * clearance
     rng = np.random.default_rng(seed)
     for r in radii_rad:
         cand = np.clip(qs + rng.uniform(-r, r, (samples, checker.dof)), checker.lower, checker.upper)
@@ -490,8 +488,8 @@ def escape_start(checker: CollisionChecker, q_start, seed: int | None = 0, radii
         i = relaxed.first_valid_motion(qs, cand)
         if i is not None:
             return cand[i], relaxed.margin_m
-    raise SelfModelError(f"the start pose is within the margin ({checker.margin_m * 1e3:.0f} mm) of the obstacle "
-                         "and no nearby state clears it")
+    raise SelfModelError("the self-model puts the start pose in collision with the obstacle under the "
+                         f"{checker.rule} rule, and no nearby state clears it")
 
 
 def avoid(
