@@ -465,3 +465,15 @@ def test_view_warns_when_it_listens_beyond_this_machine(monkeypatch, capsys):
         else:
             assert err == []
     assert [kw["allow_remote"] for kw in asked] == [True, True, True, True, False]
+
+
+def test_interpolate_writes_into_the_run_folder_by_default(box_arm_run, tmp_path, monkeypatch):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run)
+    monkeypatch.chdir(tmp_path)
+    assert main(["interpolate", "--run", str(run), "--from=0", "--to=1", "--poses", "2", "--resolution", "24",
+                 "--quiet"]) == 0
+    assert sorted(p.name for p in (run / "interpolation").iterdir()) == ["step_00.ply", "step_01.ply"]
+    assert not (tmp_path / "interpolation").exists()

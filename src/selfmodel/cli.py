@@ -334,8 +334,8 @@ class Interpolate:
     """End joint angles, radians, comma-separated."""
     poses: int = 5
     """Poses along the path (>= 2), both ends included; one mesh each."""
-    out: Path = Path("interpolation")
-    """Output folder for step_XX.ply."""
+    out: Path | None = None
+    """Output folder for step_XX.ply (default: RUN/interpolation)."""
     resolution: int = 192
     """Marching-cubes resolution."""
     device: str = "cpu"
@@ -350,7 +350,8 @@ class Interpolate:
         q1 = parse_joints(self.to, model.dof, "--to", limits)
         if self.poses < 2:
             raise SelfModelError(f"--poses must be at least 2; got {self.poses}")
-        for path, triangles in write_interpolation(model, q0, q1, self.out, self.poses, self.resolution,
+        out = self.out if self.out is not None else RunFolder(self.run).interpolation
+        for path, triangles in write_interpolation(model, q0, q1, out, self.poses, self.resolution,
                                                    progress=not self.quiet):
             print(f"wrote {path} ({triangles} triangles)")
 

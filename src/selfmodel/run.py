@@ -20,6 +20,7 @@
       figures/                 ``selfmodel figures`` (and the report's figures)
       report.html              ``selfmodel report``
       renders/                 ``selfmodel render``
+      interpolation/           ``selfmodel interpolate`` (step_XX.ply)
       adapt.json               in a run made by ``selfmodel adapt``: its recovery curve
       skipped.json             {stage: reason} of the stages that were refused or skipped
                                (the demo notes them; the report lists them)
@@ -77,6 +78,7 @@ class RunFolder:
     FIGURES: ClassVar[str] = "figures"
     REPORT: ClassVar[str] = "report.html"
     RENDERS: ClassVar[str] = "renders"
+    INTERPOLATION: ClassVar[str] = "interpolation"
     ADAPT: ClassVar[str] = "adapt.json"
     SKIPPED: ClassVar[str] = "skipped.json"
     DAMAGE_SUFFIX: ClassVar[str] = "-damage"
@@ -156,6 +158,10 @@ class RunFolder:
         return self.path / self.RENDERS
 
     @property
+    def interpolation(self) -> Path:
+        return self.path / self.INTERPOLATION
+
+    @property
     def adapt(self) -> Path:
         return self.path / self.ADAPT
 
@@ -222,7 +228,7 @@ class RunFolder:
         Files a user put into the folder are not among them."""
         files = (self.record, self.weights, self.checkpoint, self.evidence, self.metrics, self.eval_json, self.eval_md,
                  self.ee_head, self.ee_report, self.ee_scratch, self.report, self.skipped)
-        return files, (self.snapshots, self.tasks, self.figures)
+        return files, (self.snapshots, self.tasks, self.figures, self.renders, self.interpolation)
 
     # ----- the record ----------------------------------------------------------------------------
     def exists(self) -> bool:

@@ -79,3 +79,31 @@ def test_models_without_a_bound_say_so(box_arm_dataset, tmp_path, model):
     with_bound = CollisionChecker(model, pts, margin_m="bound", bound_floor_m=0.01).in_collision(qs)
     floor_only = CollisionChecker(model, pts, margin_m=0.01).in_collision(qs)
     assert np.all(with_bound >= floor_only)
+
+
+def test_avoid_with_the_bound_margin_runs_through_the_task_layer(box_arm_run, tmp_path):
+    import shutil
+
+    from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
+    from selfmodel.tasks.experiment import AvoidOptions, load_subject, run_avoid
+    from selfmodel.tasks.touch import TouchOptions
+
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run)
+    train_ee_head(run, False, EEHeadConfig(steps=60))
+    subject = load_subject(run)
+    kw = dict(options=TouchOptions(starts=8, iterations=40), rules=("min",), time_limit_s=1.0)
+    with pytest.raises(SelfModelError):  # a bound the checker does not know
+        AvoidOptions(margin_m="bnd")
+    # the few-second model is unsure near its base: its bound keeps the body off the cube by more
+    # than it can clear at the start, which the planner says rather than guessing
+    try:
+        out = run_avoid(subject, 2, 0, margin_m="bound", bound_floor_m=0.01, **kw)
+    except SelfModelError as e:
+        assert "error bound" in str(e)
+    else:
+        c = out["rules"]["min"]["checker"]
+        assert c["margin_m"] == "bound" and c["bound_floor_m"] == 0.01
+        assert sum(out["rules"]["min"]["statuses"].values()) == 2
+    fixed = run_avoid(subject, 2, 0, margin_m=0.01, **kw)
+    assert fixed["rules"]["min"]["checker"]["margin_m"] == 0.01

@@ -19,7 +19,9 @@ Ray is an optional dependency: ``pip install "selfmodel[ray]"``.
 from __future__ import annotations
 
 import logging
+import os
 import signal
+import socket
 import threading
 from pathlib import Path
 
@@ -77,6 +79,7 @@ class RayBackend:
         previous_term = signal.getsignal(signal.SIGTERM) if on_main else None
         quiet = {"logging_level": logging.WARNING}
         try:
+            _probe(os.environ.get("RAY_ADDRESS", "") if self.address == "auto" else self.address)
             if self.address == LOCAL:
                 ray.init(address=LOCAL, num_cpus=self.workers, include_dashboard=False, log_to_driver=False, **quiet)
             elif self.address.startswith("ray://"):
@@ -84,8 +87,12 @@ class RayBackend:
             else:
                 ray.init(address=self.address, log_to_driver=False, **quiet)
         except (ConnectionError, RuntimeError, ValueError, TimeoutError, OSError) as e:
-            where = "start a local Ray instance" if self.address == LOCAL else f"connect to the Ray cluster at {self.address}"
-            raise SelfModelError(f"cannot {where}: {_first_line(e)}") from None
+            if self.address == LOCAL:
+                raise SelfModelError(f"cannot start a local Ray instance: {_first_line(e)}") from None
+            if self.address == "auto" and "Could not find any running Ray instance" in str(e):
+                raise SelfModelError("--ray auto: no Ray cluster is running on this machine and RAY_ADDRESS is not set "
+                                     "(start one with `ray start --head`, or give --ray HOST:PORT)") from None
+            raise SelfModelError(f"cannot connect to the Ray cluster at {self.address}: {_first_line(e)}") from None
         finally:
             if on_main and previous_term is not None:  # ray.init makes SIGTERM exit at once; stop cleanly instead
                 signal.signal(signal.SIGTERM, previous_term)
@@ -141,6 +148,19 @@ def _result(ray, ref, start: int, end: int) -> dict:
         raise
     except ray.exceptions.RayError as e:  # a worker or node died, an object was lost
         raise SelfModelError(f"Ray lost the task of poses {start}-{end - 1}: {_first_line(e)}") from None
+
+
+def _probe(address: str, timeout_s: float = 5.0) -> None:
+    """Fail at once when a HOST:PORT (or ray://HOST:PORT) address does not answer: Ray itself
+    retries an unreachable address for minutes."""
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return  # 'local', 'auto' or a form Ray parses itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise ConnectionError(f"nothing answers at {hostport} ({e.strerror or e})") from None
 
 
 def _first_line(e: BaseException) -> str:

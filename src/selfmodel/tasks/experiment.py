@@ -180,8 +180,8 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
 
 
 def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptions = TouchOptions(),
-              rules=("min", "sum"), planner: str = "rrtconnect", margin_m: float = 0.02, tau: float | None = None,
-              spacing_m: float = 0.02, interior_m: float | None = 0.05, time_limit_s: float = 2.0, obstacle: Box | None = None,
+              rules=("min", "sum"), planner: str = "rrtconnect", margin_m: float | str = 0.02, tau: float | None = None,
+              bound_floor_m: float = 0.015, spacing_m: float = 0.02, interior_m: float | None = 0.05, time_limit_s: float = 2.0, obstacle: Box | None = None,
               progress: bool = False) -> dict:
     """Avoid on ``n`` seeded problems with each collision rule of ``rules``; ``progress``: a bar
     on stderr per rule."""
@@ -199,7 +199,7 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
            "obstacle": box.to_dict(), "obstacle_points": int(len(pts)), "options": options.__dict__, "rules": {}}
     for rule in rules:
         t0 = time.perf_counter()
-        checker = CollisionChecker(subject.model, pts, rule=rule, margin_m=margin_m, tau=tau)
+        checker = CollisionChecker(subject.model, pts, rule=rule, margin_m=margin_m, tau=tau, bound_floor_m=bound_floor_m)
         setup_s = time.perf_counter() - t0
         rows = []
         for i, t in enumerate(_bar(tasks, f"avoid ({rule})", progress)):
@@ -276,7 +276,12 @@ def markdown(res: dict) -> str:
              "|---|---|---|---|---|---|---|"]
     for rule, R in res["rules"].items():
         c = R["checker"]
-        desc = f"min SDF <= {c['margin_m']:.3f} m" if rule == "min" else f"sum SDF <= tau = {c['tau']:.2f}"
+        if rule == "sum":
+            desc = f"sum SDF <= tau = {c['tau']:.2f}"
+        elif c["margin_m"] == "bound":
+            desc = f"min (SDF - error bound) <= {c['bound_floor_m']:.3f} m"
+        else:
+            desc = f"min SDF <= {c['margin_m']:.3f} m"
         free = R["collision_free"]
         pct = f"{100.0 * free / R['proposed']:.1f}%" if R["proposed"] else "—"
         lines.append(f"| {desc} | {R['proposed']} / {res['n']} | {free} / {R['proposed']} ({pct}) | {_ms(R['ee_error'])} | "
@@ -296,8 +301,12 @@ class AvoidOptions:
     rule: Literal["both", "min", "sum"] = "both"
     """Collision rule: 'min' (min SDF over the obstacle points <= margin), 'sum' (the
     paper's: sum of SDF <= tau) or both."""
-    margin_m: float = 0.02
-    """Safety margin of the min rule, metres."""
+    margin_m: float | Literal["bound"] = 0.02
+    """Safety margin of the min rule, metres, or 'bound': the model's calibrated error bound at
+    every obstacle point plus bound_floor_m (fast runs)."""
+    bound_floor_m: float = 0.015
+    """With margin_m 'bound': the part of the margin that covers the obstacle's point spacing
+    and the travel between checked states, metres."""
     tau: float | None = None
     """Threshold of the sum rule (sum of SDF over the obstacle points, metres); default
     calibrated on the model."""
@@ -305,8 +314,11 @@ class AvoidOptions:
     """Seconds per plan (goal search + planning)."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.margin_m, (int, float)) and math.isfinite(self.margin_m) and self.margin_m >= 0):
-            raise SelfModelError(f"avoid option margin_m must be a number of metres >= 0; got {self.margin_m!r}")
+        if self.margin_m != "bound" and not (isinstance(self.margin_m, (int, float)) and math.isfinite(self.margin_m)
+                                             and self.margin_m >= 0):
+            raise SelfModelError(f"avoid option margin_m must be a number of metres >= 0 or 'bound'; got {self.margin_m!r}")
+        if not (isinstance(self.bound_floor_m, (int, float)) and math.isfinite(self.bound_floor_m) and self.bound_floor_m >= 0):
+            raise SelfModelError(f"avoid option bound_floor_m must be a number of metres >= 0; got {self.bound_floor_m!r}")
         if self.tau is not None and not (isinstance(self.tau, (int, float)) and math.isfinite(self.tau)):
             raise SelfModelError(f"avoid option tau must be a finite number of metres; got {self.tau!r}")
         if not (isinstance(self.time_limit_s, (int, float)) and math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
@@ -348,7 +360,7 @@ def run_task(subject: Subject, kind: str, out: str | Path, n: int = 100, seed: i
         res = run_touch_ee(subject, n, seed, options, progress=progress)
     else:
         a = avoid_options
-        res = run_avoid(subject, n, seed, options, rules=a.rules, planner=a.planner, margin_m=a.margin_m, tau=a.tau,
+        res = run_avoid(subject, n, seed, options, rules=a.rules, planner=a.planner, margin_m=a.margin_m, bound_floor_m=a.bound_floor_m, tau=a.tau,
                         time_limit_s=a.time_limit_s, progress=progress)
     try:
         Path(out).mkdir(parents=True, exist_ok=True)
