@@ -43,6 +43,17 @@ def _train(data: str, out: str, minutes: float, over: dict) -> None:
     train(data, out, cfg, overwrite=Path(out).exists(), progress=False)
 
 
+def _finished(run: Path, minutes: float) -> bool:
+    """A run of this stage that already trained for the budget (a re-run of the stage goes on
+    from it instead of training again)."""
+    f = run / "run.json"
+    if not f.exists():
+        return False
+    rec = json.loads(f.read_text())
+    return bool(rec.get("status", {}).get("done")) and rec.get("train_config", {}).get("minutes") == minutes \
+        and rec.get("train_config", {}).get("steps") is None
+
+
 def _datasets(work: Path, poses: int) -> dict[str, Path]:
     from selfmodel.data.collect_job import collect_dataset, rig_for
     from selfmodel.robots import load_robot
@@ -112,9 +123,10 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     ctx = mp.get_context("spawn")
     outs = {name: work / f"noise-{name.replace(' ', '_').replace(',', '').replace('+', 'plus')}" for name in VARIANTS}
     names = list(VARIANTS)
-    for k in range(0, len(names), 2):  # two at a time, one core each
+    todo = [n for n in names if not _finished(outs[n], minutes)]
+    for k in range(0, len(todo), 2):  # two at a time, one core each
         procs = [ctx.Process(target=_train, args=(str(data[VARIANTS[n][0]]), str(outs[n]), minutes, VARIANTS[n][1]))
-                 for n in names[k : k + 2]]
+                 for n in todo[k : k + 2]]
         for p in procs:
             p.start()
         for p in procs:
@@ -124,6 +136,10 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]
+        if "systematic" not in (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}):
+            from selfmodel.train.loop import rebuild_evidence
+
+            rebuild_evidence(outs[n], data=d)  # a run trained before the bound had its systematic term
         ev = evaluate(outs[n], d, EvalConfig(poses=n_eval), progress=True)
         rec = json.loads((outs[n] / "run.json").read_text())
         res["variants"][n] = {"dataset": str(d), "overrides": VARIANTS[n][1], "summary": ev["summary"],

@@ -107,3 +107,32 @@ def test_avoid_with_the_bound_margin_runs_through_the_task_layer(box_arm_run, tm
         assert sum(out["rules"]["min"]["statuses"].values()) == 2
     fixed = run_avoid(subject, 2, 0, margin_m=0.01, **kw)
     assert fixed["rules"]["min"]["checker"]["margin_m"] == 0.01
+
+
+def test_calibration_accuracy_widens_the_bound_in_quadrature(box_arm_run, tmp_path):
+    import shutil
+
+    from selfmodel.train.evidence import EvidenceConfig, normal_quantile, systematic_sigma
+    from selfmodel.train.loop import rebuild_evidence
+
+    rig = {"cameras": [{"position_m": [1.0, 0.0, 0.42]}, {"position_m": [0.0, 0.0, 1.42]}],
+           "noise": {"enabled": True, "extrinsic_rot_deg": 0.3, "extrinsic_trans_m": 0.002}}
+    pivot = np.array([0.0, 0.0, 0.42])
+    expect = np.sqrt(2 / 3 * (np.radians(0.3) * 1.0) ** 2 + 0.002**2)
+    assert np.isclose(systematic_sigma(EvidenceConfig(), rig, pivot), expect)
+    assert systematic_sigma(EvidenceConfig(), {**rig, "noise": {"enabled": False}}, pivot) == 0.0  # clean data
+    assert systematic_sigma(EvidenceConfig(calibration_rot_deg=0.0, calibration_trans_m=0.001), rig, pivot) == 0.001
+    # a finished run's bound made again with the same settings is the same; with a stated
+    # calibration accuracy it grows by it in quadrature
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run)
+    p = np.random.default_rng(4).uniform(-0.2, 0.2, (500, 3)) + [0, 0, 0.2]
+    _, b0 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
+    rebuild_evidence(run)
+    _, b1 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
+    assert np.allclose(b0, b1, atol=1e-6)
+    info = rebuild_evidence(run, EvidenceConfig(calibration_rot_deg=0.0, calibration_trans_m=0.003))
+    _, b2 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
+    z = normal_quantile(0.95)
+    assert np.isclose(info["systematic_sigma_m"], 0.003)
+    assert np.allclose(b2, np.sqrt(b1**2 + (z * 0.003) ** 2), rtol=1e-4, atol=1e-6)

@@ -20,6 +20,18 @@ residuals, made non-decreasing in the gap; beyond the largest calibrated gap it 
 one with the gap (the surface can be anywhere up to the nearest evidence). The validation
 targets themselves are noisy, which makes the bound conservative. Everything is in network
 units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to metres.
+
+What validation poses cannot show: they are seen by the same cameras as the training poses, so
+an error the cameras' calibration shares with both (the whole rig off by the same motion, and
+whatever of each camera's own error the self-calibration did not remove) moves the belief and
+the validation targets together. Such a systematic error is bounded only by how well the
+cameras were calibrated: with a stated calibration accuracy (per camera, one standard
+deviation: a rotation and a translation; from the rig's sensor model when the data are
+simulated with noise, or given in :attr:`EvidenceConfig.calibration_rot_deg` /
+``calibration_trans_m``) its displacement along a surface normal has a standard deviation
+``sigma = sqrt(2/3 (rot L)^2 + trans^2)`` at the lever ``L`` from the cameras to the scene's
+centre, and the bound adds it in quadrature: ``sqrt(b^2 + (z sigma)^2)`` with ``z`` the
+two-sided normal quantile of the coverage. No credit is taken for the self-calibration.
 """
 
 from __future__ import annotations
@@ -54,14 +66,21 @@ class EvidenceConfig:
     band: float = 0.11
     """Calibrate on validation targets within this distance of the observed surface, network
     units (0.11 is 5 cm for the wx200)."""
+    calibration_rot_deg: float | None = None
+    """The cameras' calibration accuracy, rotation (deg, one standard deviation per axis);
+    None: the rig's sensor model when the data were simulated with noise, else 0."""
+    calibration_trans_m: float | None = None
+    """The cameras' calibration accuracy, translation (m, one standard deviation per axis);
+    None: as for the rotation."""
 
 
 class Evidence(torch.nn.Module):
     """Per part: a distance-to-evidence grid in the part's frame, and the calibrated bound."""
 
     def __init__(self, grids: list[torch.Tensor], lows: torch.Tensor, voxel: float, gap_edges: torch.Tensor,
-                 bound_values: torch.Tensor):
+                 bound_values: torch.Tensor, systematic: float = 0.0):
         super().__init__()
+        self.systematic = float(systematic)
         self.K = len(grids)
         shape = np.max([g.shape for g in grids], axis=0)
         padded = torch.full((self.K, 1, *map(int, shape)), float("inf"))
@@ -77,7 +96,8 @@ class Evidence(torch.nn.Module):
     # ----- persistence ----------------------------------------------------------------------
     def state(self) -> dict[str, torch.Tensor]:
         return {"grids": self.grids.half(), "lows": self.lows, "gap_edges": self.gap_edges,
-                "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel])}
+                "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel]),
+                "systematic": torch.tensor([self.systematic])}
 
     @classmethod
     def from_state(cls, t: dict[str, torch.Tensor]) -> "Evidence":
@@ -89,6 +109,7 @@ class Evidence(torch.nn.Module):
         ev.register_buffer("gap_edges", t["gap_edges"].float())
         ev.register_buffer("bound_values", t["bound_values"].float())
         ev.voxel = float(t["voxel"][0])
+        ev.systematic = float(t["systematic"][0]) if "systematic" in t else 0.0
         return ev
 
     # ----- queries --------------------------------------------------------------------------
@@ -117,7 +138,10 @@ class Evidence(torch.nn.Module):
         i = torch.bucketize(gap.contiguous(), e[1:-1])
         out = b[i]
         beyond = gap > e[-1]
-        return torch.where(beyond, b[-1] + (gap - e[-1]), out)
+        out = torch.where(beyond, b[-1] + (gap - e[-1]), out)
+        if self.systematic > 0:
+            out = torch.sqrt(out * out + self.systematic**2)
+        return out
 
 
 def _part_frame(net, x: torch.Tensor, q: torch.Tensor):
@@ -184,9 +208,30 @@ def build_evidence(net, surface_x: np.ndarray, surface_q: np.ndarray, cfg: Evide
     return grids, torch.stack(lows)
 
 
+def systematic_sigma(cfg: EvidenceConfig, rig: dict | None, pivot_m: np.ndarray) -> float:
+    """Standard deviation (m) along a normal of the displacement a camera's calibration error
+    causes at the scene's centre (module docstring); 0 without a stated accuracy."""
+    noise = (rig or {}).get("noise") or {}
+    simulated = bool(noise.get("enabled"))
+    rot = cfg.calibration_rot_deg if cfg.calibration_rot_deg is not None else (noise.get("extrinsic_rot_deg", 0.0) if simulated else 0.0)
+    tr = cfg.calibration_trans_m if cfg.calibration_trans_m is not None else (noise.get("extrinsic_trans_m", 0.0) if simulated else 0.0)
+    cams = (rig or {}).get("cameras") or []
+    if not cams or (rot == 0 and tr == 0):
+        return 0.0
+    lever = float(np.mean([np.linalg.norm(np.asarray(c["position_m"], float) - pivot_m) for c in cams]))
+    return float(math.sqrt(2.0 / 3.0 * (math.radians(rot) * lever) ** 2 + tr**2))
+
+
+def normal_quantile(coverage: float) -> float:
+    """Two-sided standard normal quantile: P(|Z| <= z) = coverage."""
+    from scipy.stats import norm
+
+    return float(norm.ppf(0.5 + coverage / 2.0))
+
+
 @torch.no_grad()
 def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
-              q: np.ndarray, usable: np.ndarray) -> tuple[Evidence, dict]:
+              q: np.ndarray, usable: np.ndarray, systematic: float = 0.0) -> tuple[Evidence, dict]:
     """The bound calibrated on validation samples x (P, S, 3) with targets t (P, S) at joints
     q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
     within ``cfg.band`` of the observed surface)."""
@@ -221,6 +266,8 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values))
     info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
             "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g)).numpy())) if len(r) else float("nan")}
+    ev.systematic = float(systematic)
+    info["systematic"] = float(systematic)
     return ev, info
 
 

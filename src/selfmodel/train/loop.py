@@ -44,7 +44,7 @@ from .checkpoint import (
 from .chain_init import ChainInitConfig
 from .distributed import Distributed
 from .calibration import CameraCalibration
-from .evidence import EvidenceConfig, build_evidence, calibrate
+from .evidence import EvidenceConfig, build_evidence, calibrate, normal_quantile, systematic_sigma
 from .samples import KIND_BOUND, SampleConfig, pose_samples
 
 
@@ -513,9 +513,56 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
     usable = (dv.kind != KIND_BOUND) & (np.abs(dv.t) < ec.band)
-    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable)
+    lo_b, hi_b = ds.bounds_m
+    sigma_m = systematic_sigma(ec, ds.manifest.get("rig"), (np.asarray(lo_b) + np.asarray(hi_b)) / 2)
+    systematic = norm.distance_to_net(normal_quantile(ec.coverage) * sigma_m)
+    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable, systematic)
     save_tensors(RunFolder(out).evidence, ev.state())
-    return {**info, "poses": int(len(pick)), "calibration_poses": int(len(val)), "units": "network"}
+    return {**info, "poses": int(len(pick)), "calibration_poses": int(len(val)), "units": "network",
+            "systematic_sigma_m": sigma_m}
+
+
+def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None, data: str | Path | None = None) -> dict:
+    """Make a finished fast run's evidence and error bound again (``evidence``: other settings
+    than those it was trained with), from its weights, its camera corrections and the same
+    training and validation poses; returns the record's new ``bound`` entry."""
+    from ..model.registry import build_model
+    from .checkpoint import load_tensors
+
+    run = RunFolder(run_dir)
+    raw = run.read_dict()
+    if raw.get("preset") != "fast":
+        raise SelfModelError(f"{run.path} is a {raw.get('preset')} run: only fast runs have an error bound")
+    ds = Dataset(data) if data is not None else Dataset(run.read().dataset_folder(None))
+    tc = dict(raw["train_config"])
+    samples = {k: tuple(v) if isinstance(v, list) else v for k, v in tc.get("samples", {}).items()}
+    ev_cfg = evidence or EvidenceConfig(**tc.get("evidence", {}))
+    cfg = replace(PRESETS["fast"], seed=int(tc.get("seed", 0)), max_poses=int(tc.get("max_poses", 3000)),
+                  samples=SampleConfig(**samples), evidence=ev_cfg)
+    norm = Normalizer.from_dict(raw["normalizer"])
+    model = build_model("fast", norm, raw["model_config"])
+    model.load_state_dict(load_tensors(run.weights))
+    calib = None
+    if "camera_calibration" in raw and run.checkpoint.exists():
+        tensors = load_tensors(run.checkpoint)
+        c = {k[6:]: v for k, v in tensors.items() if k.startswith("calib.")}
+        if c:
+            calib = CameraCalibration(c["rot"].shape[0])
+            calib.load_state_dict(c)
+    split = raw["split"]
+    train_idx = np.asarray(split["train"])
+    fit_idx = train_idx
+    if cfg.max_poses and len(train_idx) > cfg.max_poses:
+        pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
+        fit_idx = train_idx[np.sort(pick)]
+    data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, False)
+    t0 = time.perf_counter()
+    bound = _make_evidence(model, calib, data_tr, ds, split, norm, cfg, run.path)
+    bound["seconds"] = round(time.perf_counter() - t0, 2)
+    raw["bound"] = bound
+    raw["train_config"]["evidence"] = asdict(ev_cfg)
+    write_run(run.path, raw)
+    return bound
 
 
 def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer, kind=None, cam=None):
