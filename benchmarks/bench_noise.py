@@ -136,10 +136,11 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]
-        if "systematic" not in (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}):
+        from selfmodel.train.evidence import GAP_KIND
+        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") != GAP_KIND:
             from selfmodel.train.loop import rebuild_evidence
 
-            rebuild_evidence(outs[n], data=d)  # a run trained before the bound had its systematic term
+            rebuild_evidence(outs[n], data=d)  # a run whose bound was made by an earlier version
         ev = evaluate(outs[n], d, EvalConfig(poses=n_eval), progress=True)
         rec = json.loads((outs[n] / "run.json").read_text())
         res["variants"][n] = {"dataset": str(d), "overrides": VARIANTS[n][1], "summary": ev["summary"],

@@ -111,7 +111,7 @@ class LearnedSelfModel(SelfModel):
         q_net = self.normalizer.joints_to_net(q).float()
         d_net, g = gap(self.net, self.evidence, x_net, q_net)
         d = self.normalizer.distance_to_world(d_net.to(p_world.dtype)) + outside
-        b = self.normalizer.distance_to_world(self.evidence.bound(g)).to(p_world.dtype)
+        b = self.normalizer.distance_to_world(self.evidence.bound(g, d_net)).to(p_world.dtype)
         return d, b
 
     def _move_to(self, device: torch.device) -> None:

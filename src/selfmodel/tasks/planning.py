@@ -472,12 +472,14 @@ def escape_start(checker: CollisionChecker, q_start, seed: int | None = 0, radii
     import copy
 
     qs = checker._check(q_start)[0]
-    clearance = float(checker._sdf_stats(qs[None])[0][0])  # the body's distance to the nearest obstacle point
+    # the first edge is judged by the min rule on the model's distances alone (the robot stands
+    # at the start, so its uncertainty there is no reason to refuse it), at half the start's clearance
+    relaxed = copy.copy(checker)
+    relaxed.rule, relaxed.use_bound = "min", False
+    clearance = float(relaxed._sdf_stats(qs[None])[0][0])  # the body's distance to the nearest obstacle point
     if clearance <= 0:
-        raise SelfModelError("the obstacle overlaps the robot at the start pose (per the self-model"
-                             f"{' and its error bound' if checker.use_bound else ''}): no plan can start")
-    relaxed = copy.copy(checker)  # the first edge: judged by the min rule at half the start's clearance
-    relaxed.rule, relaxed.margin_m = "min", 0.5 * clearance
+        raise SelfModelError("the obstacle overlaps the robot at the start pose (per the self-model): no plan can start")
+    relaxed.margin_m = 0.5 * clearance
     rng = np.random.default_rng(seed)
     for r in radii_rad:
         cand = np.clip(qs + rng.uniform(-r, r, (samples, checker.dof)), checker.lower, checker.upper)
@@ -489,7 +491,8 @@ def escape_start(checker: CollisionChecker, q_start, seed: int | None = 0, radii
         if i is not None:
             return cand[i], relaxed.margin_m
     raise SelfModelError("the self-model puts the start pose in collision with the obstacle under the "
-                         f"{checker.rule} rule, and no nearby state clears it")
+                         f"{checker.rule} rule{' with its error bound' if checker.use_bound else ''}, and no nearby "
+                         "state clears it")
 
 
 def avoid(

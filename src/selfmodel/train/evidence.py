@@ -17,7 +17,11 @@ The bound is a function of that gap, calibrated like a conformal predictor on th
 poses (never trained on): their targets near the observed surface give residuals ``|sdf -
 target|``, binned by gap; the bound of a bin is the finite-sample 95% quantile of its
 residuals, made non-decreasing in the gap; beyond the largest calibrated gap it grows one for
-one with the gap (the surface can be anywhere up to the nearest evidence). The validation
+one with the gap (the surface can be anywhere up to the nearest evidence). The gap takes the
+nearest evidence of any part (far from the body, that is the observed surface the distance is
+to). Beyond the band the bound is calibrated in (5 cm for the wx200), training only asked the
+SDF to be at least that far, on the right side: there the bound is the one at gap 0 plus the
+excess beyond the band (so ``sdf - bound`` stays at the band's width less that bound). The validation
 targets themselves are noisy, which makes the bound conservative. Everything is in network
 units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to metres.
 
@@ -78,9 +82,10 @@ class Evidence(torch.nn.Module):
     """Per part: a distance-to-evidence grid in the part's frame, and the calibrated bound."""
 
     def __init__(self, grids: list[torch.Tensor], lows: torch.Tensor, voxel: float, gap_edges: torch.Tensor,
-                 bound_values: torch.Tensor, systematic: float = 0.0):
+                 bound_values: torch.Tensor, systematic: float = 0.0, band: float = math.inf):
         super().__init__()
         self.systematic = float(systematic)
+        self.band = float(band)
         self.K = len(grids)
         shape = np.max([g.shape for g in grids], axis=0)
         padded = torch.full((self.K, 1, *map(int, shape)), float("inf"))
@@ -97,7 +102,7 @@ class Evidence(torch.nn.Module):
     def state(self) -> dict[str, torch.Tensor]:
         return {"grids": self.grids.half(), "lows": self.lows, "gap_edges": self.gap_edges,
                 "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel]),
-                "systematic": torch.tensor([self.systematic])}
+                "systematic": torch.tensor([self.systematic]), "band": torch.tensor([self.band])}
 
     @classmethod
     def from_state(cls, t: dict[str, torch.Tensor]) -> "Evidence":
@@ -110,6 +115,7 @@ class Evidence(torch.nn.Module):
         ev.register_buffer("bound_values", t["bound_values"].float())
         ev.voxel = float(t["voxel"][0])
         ev.systematic = float(t["systematic"][0]) if "systematic" in t else 0.0
+        ev.band = float(t["band"][0]) if "band" in t else math.inf
         return ev
 
     # ----- queries --------------------------------------------------------------------------
@@ -132,15 +138,22 @@ class Evidence(torch.nn.Module):
             out[m] = v.view(-1) + outside
         return out
 
-    def bound(self, gap: torch.Tensor) -> torch.Tensor:
-        """The calibrated bound (network units) for gaps (...)."""
+    def bound(self, gap: torch.Tensor, sdf: torch.Tensor | None = None) -> torch.Tensor:
+        """The calibrated bound (network units) for gaps (...). With the SDF: beyond the band
+        it was calibrated in (where training only asked the SDF to be at least the band, on the
+        right side), the bound is the one at gap 0 plus how far beyond the band the point is."""
         e, b = self.gap_edges.to(gap.dtype), self.bound_values.to(gap.dtype)
+        if sdf is not None and math.isfinite(self.band):
+            far = sdf.abs() > self.band
+            gap = torch.where(far, torch.zeros_like(gap), gap)
         i = torch.bucketize(gap.contiguous(), e[1:-1])
         out = b[i]
         beyond = gap > e[-1]
         out = torch.where(beyond, b[-1] + (gap - e[-1]), out)
         if self.systematic > 0:
             out = torch.sqrt(out * out + self.systematic**2)
+        if sdf is not None and math.isfinite(self.band):
+            out = torch.where(far, out + (sdf.abs() - self.band), out)
         return out
 
 
@@ -156,11 +169,23 @@ def _part_frame(net, x: torch.Tensor, q: torch.Tensor):
     return k, x_k, d
 
 
+GAP_KIND = "nearest evidence of any part; beyond the band, the band's bound plus the excess"
+"""How :func:`gap` measures the distance to the evidence (stored with a run's bound)."""
+
+
 @torch.no_grad()
 def gap(net, evidence: Evidence, x: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(SDF, gap), both (B, N) network units, of points x (B, N, 3) at joints q (B, dof)."""
-    k, x_k, d = _part_frame(net, x, q)
-    e = evidence.distance(x_k.reshape(-1, 3), k.reshape(-1)).view_as(d)
+    """(SDF, gap), both (B, N) network units, of points x (B, N, 3) at joints q (B, dof). The
+    distance to the evidence is to the nearest observed point of any part (each in its own
+    frame): far from the body, that is the observed surface the distance itself is to."""
+    R, t = net.kinematic(q)
+    d = net.combine(net.part_sdf(x, R, t))
+    x_all = torch.einsum("bkji,bnj->bkni", R, x) - torch.einsum("bkji,bkj->bki", R, t)[:, :, None]  # (B, K, N, 3)
+    B, K, N, _ = x_all.shape
+    e = torch.full_like(d, float("inf"))
+    for j in range(K):
+        pts = x_all[:, j].reshape(-1, 3)
+        e = torch.minimum(e, evidence.distance(pts, torch.full((len(pts),), j, dtype=torch.long)).view(B, N))
     return d, (e - d.abs()).clamp_min(0)
 
 
@@ -267,7 +292,10 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
             "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g)).numpy())) if len(r) else float("nan")}
     ev.systematic = float(systematic)
+    ev.band = float(cfg.band)
     info["systematic"] = float(systematic)
+    info["band"] = float(cfg.band)
+    info["gap"] = GAP_KIND
     return ev, info
 
 
