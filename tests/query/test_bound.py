@@ -129,10 +129,15 @@ def test_calibration_accuracy_widens_the_bound_in_quadrature(box_arm_run, tmp_pa
     p = np.random.default_rng(4).uniform(-0.2, 0.2, (500, 3)) + [0, 0, 0.2]
     _, b0 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
     rebuild_evidence(run)
-    _, b1 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
+    d1, b1 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
     assert np.allclose(b0, b1, atol=1e-6)
+    near = np.abs(d1) < 0.045  # within the band the bound was calibrated in (5 cm here)
+    assert near.sum() > 20
     info = rebuild_evidence(run, EvidenceConfig(calibration_rot_deg=0.0, calibration_trans_m=0.003))
     _, b2 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
     z = normal_quantile(0.95)
     assert np.isclose(info["systematic_sigma_m"], 0.003)
-    assert np.allclose(b2, np.sqrt(b1**2 + (z * 0.003) ** 2), rtol=1e-4, atol=1e-6)
+    assert np.allclose(b2[near], np.sqrt(b1[near] ** 2 + (z * 0.003) ** 2), rtol=1e-4, atol=1e-6)
+    # beyond the band, the bound grows with the excess: sdf - bound stays near the band's width
+    far = np.abs(d1) > 0.06
+    assert far.any() and np.all(d1[far] - b1[far] > 0.0)
