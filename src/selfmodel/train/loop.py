@@ -391,11 +391,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
-        fit_idx = train_idx
-        if cfg.max_poses and len(train_idx) > cfg.max_poses:
-            pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
-            fit_idx = train_idx[np.sort(pick)]
-        fit_idx = fit_idx[dist.rank :: dist.world]
+        fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
         data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, progress)
         data_va = _FastData(ds, val_idx, norm, cfg.samples, cfg.seed + 1, False)
     else:
@@ -484,7 +480,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         v = validate(model, data_va, cfg, norm, dev)
         append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
         save()
-        if cfg.preset == "fast" and cfg.evidence.enabled and hasattr(model, "part_sdf"):
+        if cfg.preset == "fast" and cfg.evidence.enabled:
             t_ev = time.perf_counter()
             record["bound"] = _make_evidence(model, calib_cams, data_tr, ds, split, norm, cfg, out)
             record["bound"]["seconds"] = round(time.perf_counter() - t_ev, 2)
@@ -492,6 +488,15 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         write_run(out, record)
     dist.barrier()
     return out
+
+
+def _fit_indices(train_idx: np.ndarray, cfg: TrainConfig) -> np.ndarray:
+    """The training poses whose targets are precomputed: a seeded subset of at most
+    ``cfg.max_poses`` (fast preset), in pose order."""
+    if cfg.max_poses and len(train_idx) > cfg.max_poses:
+        pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
+        return train_idx[np.sort(pick)]
+    return train_idx
 
 
 @torch.no_grad()
@@ -550,12 +555,7 @@ def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None
             calib = CameraCalibration(c["rot"].shape[0])
             calib.load_state_dict(c)
     split = raw["split"]
-    train_idx = np.asarray(split["train"])
-    fit_idx = train_idx
-    if cfg.max_poses and len(train_idx) > cfg.max_poses:
-        pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
-        fit_idx = train_idx[np.sort(pick)]
-    data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, False)
+    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.samples, cfg.seed, False)
     t0 = time.perf_counter()
     bound = _make_evidence(model, calib, data_tr, ds, split, norm, cfg, run.path)
     bound["seconds"] = round(time.perf_counter() - t0, 2)
