@@ -23,7 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-STAGES = ["collect", "learn", "learn_kuka", "noise", "plan", "plan_bound", "damage"]
+STAGES = ["collect", "learn", "learn_kuka", "noise", "plan", "plan_bound", "damage", "morphologies", "demo_busy"]
 
 
 def machine() -> dict:
@@ -52,7 +52,9 @@ def machine() -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short version (<= 10 min in all)")
-    ap.add_argument("--only", nargs="*", default=None, help=f"stages to measure (default: all of {STAGES})")
+    ap.add_argument("--only", nargs="*", default=None,
+                    help=f"stages to measure (default: all of {STAGES}); `--only` alone re-renders the Markdown "
+                         "from the stored results without measuring")
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     ap.add_argument("--work", default=str(ROOT / "bench-out"), help="scratch folder for datasets and runs")
     a = ap.parse_args()
@@ -70,9 +72,23 @@ def main() -> int:
         t0 = time.time()
         res = mod.run(quick=a.quick, work=work)
         res["_meta"] = {**machine(), "quick": a.quick, "seconds": round(time.time() - t0, 1)}
-        tmp = HERE / "results" / f".{s}.json.tmp"
-        tmp.write_text(json.dumps(res, indent=2))
-        os.replace(tmp, HERE / "results" / f"{s}.json")
+        write_result(s, res)
+    write_markdown(Path(a.out))
+    print(f"[bench] wrote {a.out}")
+    return 0
+
+
+def write_result(stage: str, res: dict) -> None:
+    """Store a stage's raw result as ``results/<stage>.json`` (atomically)."""
+    tmp = HERE / "results" / f".{stage}.json.tmp"
+    tmp.write_text(json.dumps(res, indent=2))
+    os.replace(tmp, HERE / "results" / f"{stage}.json")
+
+
+def write_markdown(out: Path) -> None:
+    """Render every stage's section from its stored result into ``out`` (BENCHMARKS.md)."""
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
     parts = [
         "# Benchmarks\n",
         "Measured by `make bench` (`make bench-quick` for the short version) on the machine named in each "
@@ -92,11 +108,9 @@ def main() -> int:
             f"_Measured {m['date']} on {m['cpu']} ({m['cores']} cores), Python {m['python']}, torch {m['torch']}, "
             f"commit {m['commit']}, {'quick' if m['quick'] else 'full'} run, {m['seconds']} s._\n"
         )
-    tmp = Path(a.out).with_suffix(".md.tmp")
+    tmp = Path(out).with_suffix(".md.tmp")
     tmp.write_text("\n".join(parts))
-    os.replace(tmp, a.out)
-    print(f"[bench] wrote {a.out}")
-    return 0
+    os.replace(tmp, out)
 
 
 if __name__ == "__main__":

@@ -108,6 +108,9 @@ MINIMAL_ARGS = {
     "render": ["--run", "r"],
     "figures": ["--run", "r"],
     "report": ["--run", "r"],
+    "structure": ["--run", "r"],
+    "export-urdf": ["--run", "r", "--out", "o"],
+    "export-mesh": ["--run", "r", "--q", "0", "--out", "m.glb"],
 }
 
 

@@ -42,6 +42,7 @@ def test_the_train_loop_writes_the_files_the_run_folder_names(box_arm_run, box_a
     ("preset", 3, "preset"),
     ("robot", [], "robot"),
     ("dataset", {"path": 5}, "dataset"),
+    ("init_from", ["../run"], "init_from"),
 ])
 def test_a_malformed_record_is_one_line(box_arm_run, tmp_path, field, value, says):
     run = tmp_path / "run"
@@ -77,3 +78,37 @@ def test_a_relative_dataset_path_is_read_from_the_run_folder(box_arm_run, tmp_pa
     RunFolder(run).write(rec)
     assert RunFolder(run).read().dataset_path == (tmp_path / "data").resolve()
     assert np.isclose(RunFolder(run).read().status.seconds, rec["status"]["seconds"])
+
+
+def test_paths_are_stored_relative_to_the_run_folder_and_absolute_ones_still_read(box_arm_run, tmp_path):
+    """init_from (the run an adapted run started from) is read from the run folder when
+    relative; records of older runs, which stored it absolute, read as they are."""
+    run = tmp_path / "runs" / "adapted"
+    shutil.copytree(box_arm_run, run, ignore=shutil.ignore_patterns("snapshots", "*.safetensors"))
+    folder = RunFolder(run)
+    original = tmp_path / "runs" / "original"
+    assert folder.relative_path(original) == "../original"
+    assert folder.resolve_path("../original") == original.resolve()
+    assert folder.relative_path(run) == "." and folder.resolve_path(".") == run.resolve()
+    rec = json.loads(folder.record.read_text())
+    assert "init_from" not in rec and folder.read().init_from is None
+    for stored in (folder.relative_path(original), str(original.resolve())):
+        folder.write({**rec, "init_from": stored})
+        assert folder.read().init_from == original.resolve(), stored
+    moved = tmp_path / "elsewhere" / "runs" / "adapted"
+    shutil.copytree(run, moved)
+    folder.write({**rec, "init_from": "../original"})
+    shutil.copy(folder.record, moved / "run.json")
+    assert RunFolder(moved).read().init_from == (tmp_path / "elsewhere" / "runs" / "original").resolve()
+
+
+def test_the_train_loop_stores_init_from_relative_to_the_run(box_arm_run, box_arm_dataset, tmp_path):
+    from selfmodel.train import preset_config, train
+
+    out = tmp_path / "runs" / "adapted"
+    cfg = preset_config("fast", steps=1, poses_per_step=4, points_per_pose=256, val_every_s=1e9,
+                        checkpoint_every_s=1e9, threads=1)
+    train(box_arm_dataset, out, cfg, progress=False, init_from=box_arm_run)
+    stored = json.loads(RunFolder(out).record.read_text())["init_from"]
+    assert stored == RunFolder(out).relative_path(box_arm_run) and not stored.startswith("/")
+    assert RunFolder(out).read().init_from == box_arm_run.resolve()

@@ -16,6 +16,7 @@ from .cli_damage import Adapt, DamageExperiment, Diagnose  # resilience subcomma
 from .cli_real import PlanPoses, RosbagOptions  # real-robot subcommands (imports nothing heavy)
 from .cli_tasks import EEHead, Task  # planning subcommands
 from .cli_viz import Figures, Render, Report, View  # seeing subcommands
+from .cli_export import ExportMesh, ExportUrdf, Structure  # the learned body for other tools
 from .demo import DemoConfig, run_demo
 from .errors import SelfModelError
 from .query.learned import LearnedSelfModel
@@ -45,8 +46,8 @@ class Robots:
             for n in BUILTIN_NAMES:
                 r = load_robot(n)
                 print(f"{n:<10} {r.dof} DoF   ee link: {r.spec.ee_link}   urdf: {r.spec.urdf_path}")
-                for j, l, u in zip(r.joint_names, r.q_lower_rad, r.q_upper_rad):
-                    print(f"    {j:<18} [{l:+.4f}, {u:+.4f}] rad")
+                for j, t, l, u in zip(r.joint_names, r.joint_types, r.q_lower_rad, r.q_upper_rad):
+                    print(f"    {j:<19} [{l:+.4f}, {u:+.4f}] {'m' if t == 'prismatic' else 'rad'}")
                 r.close()
             print("\nAny URDF works too: --robot path/to/robot.urdf --joints J1 J2 ... --ee-link LINK")
             return
@@ -58,11 +59,14 @@ class Robots:
         print(f"urdf      {d['urdf']}")
         print(f"dof       {d['dof']}")
         print(f"ee link   {d['ee_link']}  offset {d['ee_offset_m']} m")
+        if any(d["base_position_m"]):
+            print(f"base      fixed at {d['base_position_m']} m")
         lo, hi = r.scene_bounds()
         print(f"bounds    min {lo.tolist()} max {hi.tolist()} m")
         print_table(
-            [[j["name"], f"{j['lower_rad']:+.4f}", f"{j['upper_rad']:+.4f}"] for j in d["joints"]],
-            ["joint", "lower (rad)", "upper (rad)"],
+            [[j["name"], j["type"], f"{j['lower_rad']:+.4f}", f"{j['upper_rad']:+.4f}",
+              "m" if j["type"] == "prismatic" else "rad"] for j in d["joints"]],
+            ["joint", "type", "lower", "upper", "unit"],
         )
 
 
@@ -393,6 +397,9 @@ SUBCOMMANDS: dict[str, type] = {
     "render": Render,
     "figures": Figures,
     "report": Report,
+    "structure": Structure,
+    "export-urdf": ExportUrdf,
+    "export-mesh": ExportMesh,
 }
 
 

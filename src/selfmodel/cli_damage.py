@@ -92,9 +92,10 @@ def _model_and_reference(run: Path | None, intact: Path | None, oracle: bool):
 
 def _run_dataset(record: RunRecord):
     from .data import Dataset
+    from .data.format import MANIFEST
 
     p = record.dataset_path or Path("")
-    if not (p / "dataset.json").exists():
+    if not (p / MANIFEST).exists():
         raise SelfModelError(f"no intact reference: the run's dataset {p} is not here; pass --intact DATA")
     return Dataset(p)
 
@@ -166,7 +167,7 @@ class DamageExperiment:
             print(json.dumps(res, indent=2))
         else:
             print(experiment_text(res))
-            print(f"wrote {out / 'experiment.json'} and {out / 'experiment.md'}")
+            print(f"wrote {out / RunFolder.DAMAGE_EXPERIMENT} and {out / RunFolder.DAMAGE_EXPERIMENT_MD}")
 
 
 __all__ = ["Adapt", "DamageExperiment", "Diagnose"]

@@ -30,6 +30,7 @@ from .damage.diagnose import diagnose
 from .damage.experiment import case_slug, collect_case
 from .damage.recover import AdaptConfig, adapt, poses_for_train_count
 from .data.collect_job import collect_dataset, rig_for
+from .data.format import MANIFEST
 from .errors import SelfModelError
 from .query.evaluate import EvalConfig, evaluate, markdown_table
 from .query.learned import LearnedSelfModel
@@ -106,7 +107,7 @@ def run_demo(cfg: DemoConfig = DemoConfig(), *, progress: bool = True, log: Call
     data = out / "data"
 
     say(f"[demo 1/7] collecting {poses} poses of wx200 with the paper's five-camera rig into {data}")
-    resume = (data / "dataset.json").exists()
+    resume = (data / MANIFEST).exists()
     ds = collect_dataset(data, robot, poses, rig=rig_for(robot), workers=cfg.workers, resume=resume, progress=progress)
     print_summary(ds.summary())
     ds.export_ply(0, out / "pose0.ply")

@@ -21,14 +21,18 @@
       report.html              ``selfmodel report``
       renders/                 ``selfmodel render``
       interpolation/           ``selfmodel interpolate`` (step_XX.ply)
-      adapt.json               in a run made by ``selfmodel adapt``: its recovery curve
+      adapt.json               in a run made by ``selfmodel adapt``: its recovery curve (the
+                               folders it names relative to the run folder)
       skipped.json             {stage: reason} of the stages that were refused or skipped
                                (the demo notes them; the report lists them)
-    RUN-damage/                beside the run: ``selfmodel damage-experiment`` (experiment.json),
+    RUN-damage/                beside the run: ``selfmodel damage-experiment`` (experiment.json, .md),
                                the demo's diagnosis (diagnosis.json) and recovered run (*/adapt.json)
 
 This module names the files and reads and writes the record; the stages write their own
-files (atomically, :mod:`selfmodel._io`). Opening a run's model, robot and dataset is
+files (atomically, :mod:`selfmodel._io`). Paths a run's files store (the dataset, the run
+``init_from`` names, the folders of ``adapt.json``) are relative to the run folder
+(:meth:`RunFolder.relative_path`, read back by :meth:`RunFolder.resolve_path`; absolute ones of
+older runs still read). Opening a run's model, robot and dataset is
 :func:`selfmodel.query.open.open_run`.
 """
 
@@ -83,7 +87,13 @@ class RunFolder:
     SKIPPED: ClassVar[str] = "skipped.json"
     DAMAGE_SUFFIX: ClassVar[str] = "-damage"
     DAMAGE_EXPERIMENT: ClassVar[str] = "experiment.json"
+    DAMAGE_EXPERIMENT_MD: ClassVar[str] = "experiment.md"
     DAMAGE_DIAGNOSIS: ClassVar[str] = "diagnosis.json"
+    #: A ``selfmodel task`` result in ``tasks/`` (``.format(kind=, n=, seed=)``), and its Markdown.
+    TASK_RESULT: ClassVar[str] = "{kind}-n{n}-s{seed}.json"
+    TASK_RESULT_MD: ClassVar[str] = "{kind}-n{n}-s{seed}.md"
+    #: A belief mesh of ``selfmodel interpolate`` in ``interpolation/`` (``.format(k=step)``).
+    INTERPOLATION_STEP: ClassVar[str] = "step_{k:02d}.ply"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", Path(self.path))
@@ -176,6 +186,11 @@ class RunFolder:
         return self.damage / self.DAMAGE_EXPERIMENT
 
     @property
+    def damage_experiment_md(self) -> Path:
+        """``RUN-damage/experiment.md``: that record as Markdown."""
+        return self.damage / self.DAMAGE_EXPERIMENT_MD
+
+    @property
     def damage_diagnosis(self) -> Path:
         """``RUN-damage/diagnosis.json``: the demo's diagnosis of one damage case."""
         return self.damage / self.DAMAGE_DIAGNOSIS
@@ -247,17 +262,28 @@ class RunFolder:
         """Replace ``run.json`` atomically."""
         atomic_write_json(self.record, record)
 
-    def dataset_location(self, dataset_dir: str | Path) -> dict:
-        """Where the record keeps its dataset: ``path`` relative to this run folder (so a run
-        and its dataset moved together, or with the same relative layout, still find each other;
-        absolute when no relative path exists, e.g. another drive) and ``absolute_path``, where
-        it was (the fallback when only the run folder moved). See :attr:`RunRecord.dataset_path`."""
-        absolute = Path(dataset_dir).resolve()
+    def relative_path(self, target: str | Path) -> str:
+        """``target`` as this folder's files store it: relative to the folder, with ``/`` (so a
+        run and what it names, moved together or with the same relative layout, still find
+        each other); absolute when no relative path exists (another drive). Read it back with
+        :meth:`resolve_path`."""
+        absolute = Path(target).resolve()
         try:
-            path = Path(os.path.relpath(absolute, self.path.resolve())).as_posix()
+            return Path(os.path.relpath(absolute, self.path.resolve())).as_posix()
         except ValueError:
-            path = str(absolute)
-        return {"path": path, "absolute_path": str(absolute)}
+            return str(absolute)
+
+    def resolve_path(self, stored: str | Path) -> Path:
+        """A path stored by :meth:`relative_path`, taken from this folder; an absolute one (as
+        runs stored before relative paths) as it is."""
+        p = Path(stored)
+        return p if p.is_absolute() else Path(os.path.normpath(self.path.resolve() / p))
+
+    def dataset_location(self, dataset_dir: str | Path) -> dict:
+        """Where the record keeps its dataset: ``path`` relative to this run folder
+        (:meth:`relative_path`) and ``absolute_path``, where it was (the fallback when only the
+        run folder moved). See :attr:`RunRecord.dataset_path`."""
+        return {"path": self.relative_path(dataset_dir), "absolute_path": str(Path(dataset_dir).resolve())}
 
     def append_metrics(self, row: dict) -> None:
         """Append one row to ``metrics.jsonl``."""
@@ -355,6 +381,9 @@ class RunRecord:
                                                                 for k in ("path", "absolute_path", "manifest_sha256"))):
             raise bad("dataset must be an object with a path")
         dataset_path = _locate_dataset(folder, ds) if ds else None
+        init_from = rec.get("init_from")
+        if init_from is not None and not (isinstance(init_from, str) and init_from):
+            raise bad(f"init_from must be the path of a run folder; got {init_from!r}")
         return cls(folder=folder, preset=preset, model_config=rec["model_config"], normalizer=norm, robot=robot,
                    joint_names=tuple(names), split=typed_split, status=status, dataset_path=dataset_path, raw=rec)
 
@@ -362,6 +391,13 @@ class RunRecord:
     def run(self) -> RunFolder:
         """The folder's files."""
         return RunFolder(self.folder)
+
+    @property
+    def init_from(self) -> Path | None:
+        """The run whose weights started this one (``selfmodel adapt``), or None: stored
+        relative to the run folder (older runs: absolute; :meth:`RunFolder.resolve_path`)."""
+        stored = self.raw.get("init_from")
+        return None if stored is None else self.run.resolve_path(stored)
 
     def get(self, key: str, default: Any = None) -> Any:
         """A field of the stored record this class does not type (``chain_init``, ``init_from``, ...)."""
@@ -405,7 +441,7 @@ def _locate_dataset(folder: Path, entry: dict) -> Path | None:
     places = []
     for p in (entry.get("path"), entry.get("absolute_path")):
         if p:
-            place = Path(p) if Path(p).is_absolute() else Path(os.path.normpath(folder.resolve() / p))
+            place = RunFolder(folder).resolve_path(p)
             if place not in places:
                 places.append(place)
     held = [p for p in places if (p / "dataset.json").is_file()]

@@ -3,16 +3,19 @@
 import hashlib
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from selfmodel.robots.damage import Damage
-from selfmodel.damage.recover import AdaptConfig, adapt, poses_for_train_count, steps_per_epoch, text
+from selfmodel.damage.recover import (ADAPT_PATH_FIELDS, AdaptConfig, adapt, poses_for_train_count, read_adapt,
+                                      steps_per_epoch, text)
 from selfmodel.data import Dataset
 from selfmodel.data.collect_job import collect_dataset
 from selfmodel.data.format import make_split
 from selfmodel.errors import SelfModelError
+from selfmodel.run import RunFolder
 
 
 def _digest(folder):
@@ -45,7 +48,17 @@ def test_adapt_writes_a_new_run_and_keeps_the_original(box_arm_run, box_stick_da
     assert _digest(box_arm_run) == before  # the original is untouched
     assert (out / "weights.safetensors").exists() and (out / "adapt.json").exists()
     rec = json.loads((out / "run.json").read_text())
-    assert rec["init_from"] == str(box_arm_run.resolve()) and rec["status"]["done"]
+    assert RunFolder(out).read().init_from == box_arm_run.resolve() and rec["status"]["done"]
+    # adapt.json names its folders relative to the adapted run; read_adapt gives them back
+    stored = json.loads((out / "adapt.json").read_text())
+    assert stored["adapted_run"] == "." and not any(Path(stored[k]).is_absolute() for k in ADAPT_PATH_FIELDS)
+    assert (out / stored["data"]).resolve() == Path(new).resolve()
+    back = read_adapt(out)
+    assert {k: back[k] for k in ADAPT_PATH_FIELDS} == {k: res[k] for k in ADAPT_PATH_FIELDS}
+    assert res["run"] == str(box_arm_run.resolve()) and res["eval_data"] == str(Path(ev).resolve())
+    # an adapt.json written before relative paths holds absolute ones: they still read
+    (out / "adapt.json").write_text(json.dumps({**stored, **{k: res[k] for k in ADAPT_PATH_FIELDS}}))
+    assert read_adapt(out) == back
     n_train = len(Dataset(new).split["train"])
     spe = steps_per_epoch(n_train, rec["train_config"]["poses_per_step"])
     assert res["observations"] == n_train and res["steps_per_epoch"] == spe
@@ -61,6 +74,33 @@ def test_adapt_writes_a_new_run_and_keeps_the_original(box_arm_run, box_stick_da
         adapt(box_arm_run, new, box_arm_run, cfg, progress=False)
     with pytest.raises(SelfModelError, match="already exists"):
         adapt(box_arm_run, new, out, cfg, progress=False)
+
+
+def test_an_adapted_run_moved_with_its_run_and_data_still_reads_and_renders(box_arm_run, box_stick_data, tmp_path):
+    """RUN-damage/adapted/adapt.json keeps its folders relative to the adapted run: after the
+    whole project moves, read_adapt and the report's damage render find the data there."""
+    import shutil
+
+    import torch
+
+    from selfmodel.viz.report import _damage_renders
+
+    torch.set_num_threads(1)
+    project = tmp_path / "project"
+    shutil.copytree(box_arm_run, project / "run", ignore=shutil.ignore_patterns("snapshots"))
+    for name, src in zip(("new", "eval"), box_stick_data):
+        shutil.copytree(src, project / name)
+    out = RunFolder(project / "run").damage / "adapted"
+    cfg = AdaptConfig(epochs=2, report_every=2, eval_poses=1, resolution=24, chamfer_samples=500)
+    adapt(project / "run", project / "new", out, cfg, eval_data=project / "eval", progress=False)
+    moved = tmp_path / "moved"
+    project.rename(moved)
+    adapted = RunFolder(moved / "run").damage / "adapted"
+    rec = read_adapt(adapted)
+    assert rec["run"] == str((moved / "run").resolve()) and rec["adapted_run"] == str(adapted.resolve())
+    assert rec["data"] == str((moved / "new").resolve()) and rec["eval_data"] == str((moved / "eval").resolve())
+    made, missing = _damage_renders(moved / "run", tmp_path / "figures", size=(64, 48), resolution=24)
+    assert not missing and len(made) == 1 and made[0][1].is_file()
 
 
 def test_adapt_refuses_data_of_another_robot(box_arm_run, tmp_path):

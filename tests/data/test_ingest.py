@@ -473,6 +473,17 @@ def test_existing_dataset_refused_and_kept_when_overwrite_fails(robot, capsys, c
     assert len(Dataset(out)) == 3
 
 
+def test_the_entry_keeps_the_public_names_and_every_source_shares_one_pipeline():
+    """data/ingest.py is the thin entry over the modules split by job: its public names are
+    those modules' objects, and files, bags and arrays all go through ingest_job."""
+    from selfmodel.data import arrays, ingest, ingest_cloud, ingest_depth, ingest_job, normals, rosbag
+
+    assert ingest.read_cloud is ingest_cloud.read_cloud and ingest.DepthRecording is ingest_depth.DepthRecording
+    assert ingest.orient_outward is normals.orient_outward is rosbag.orient_outward is arrays.orient_outward
+    assert ingest.ingest_recording is ingest_job.ingest_recording is rosbag.ingest_recording is arrays.ingest_recording
+    assert all(hasattr(ingest, name) for name in ingest.__all__)
+
+
 def test_api_raises_selfmodel_error(robot, tmp_path):
     with pytest.raises(SelfModelError, match="unknown ingest format"):
         ingest_dataset("video", tmp_path, tmp_path / "out", robot)
@@ -480,7 +491,7 @@ def test_api_raises_selfmodel_error(robot, tmp_path):
 
 @pytest.mark.parametrize("how", ["absolute", "dotdot", "symlink"])
 def test_manifest_files_outside_the_source_are_refused(capsys, cloud_copy, tmp_path, monkeypatch, how):
-    from selfmodel.data import ingest
+    from selfmodel.data import ingest_cloud
 
     outside = tmp_path / "other"
     outside.mkdir()
@@ -490,7 +501,7 @@ def test_manifest_files_outside_the_source_are_refused(capsys, cloud_copy, tmp_p
         (cloud_copy / "link.ply").symlink_to(outside / "p1.ply")
     edit_json(cloud_copy / "manifest.json", lambda d: d["poses"][1].update(cloud=name))
     read = []
-    monkeypatch.setattr(ingest, "read_cloud", lambda path: read.append(path) or pytest.fail("a cloud was read"))
+    monkeypatch.setattr(ingest_cloud, "read_cloud", lambda path: read.append(path) or pytest.fail("a cloud was read"))
     line = cli_error(capsys, "cloud", cloud_copy, tmp_path / "out")
     assert "pose 1" in line and ("absolute path" in line if how == "absolute" else "outside the source folder" in line)
     assert not read and not (tmp_path / "out").exists()

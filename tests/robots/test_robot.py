@@ -35,7 +35,7 @@ def wx200_fk_by_hand(q):
 
 
 def test_builtins_have_their_dof():
-    dofs = {"wx200": 4, "kuka_iiwa": 7, "panda": 7, "xarm6": 6}
+    dofs = {"wx200": 4, "kuka_iiwa": 7, "panda": 7, "xarm6": 6, "panda_hand": 9, "a1": 12}
     for name in BUILTIN_NAMES:
         r = load_robot(name)
         assert r.dof == dofs[name]

@@ -74,7 +74,8 @@ def _cylinder_points(rng, centre, axis, radius, half_length, n):
 
 def test_tilted_axes_and_an_invisible_flange_joint():
     """Axes that are not world axes are found by the regression and the tilt search; the last
-    joint turns a cylinder about its own axis, which only the world-axis candidates find."""
+    joint turns a cylinder about its own axis: nothing the cameras see moves with it, so it is
+    reported unobserved (not guessed), and its part explains nothing."""
     rng = np.random.default_rng(2)
     a0 = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
     a1 = np.array([0.1, 1.0, 0.15]) / np.linalg.norm([0.1, 1.0, 0.15])
@@ -88,9 +89,63 @@ def test_tilted_axes_and_an_invisible_flange_joint():
     q = rng.uniform([-2.5, -1.2, -3.0], [2.5, 1.2, 3.0], (800, 3))
     clouds = _chain_clouds(rng, q, axes, points, parts)
     est = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
-    for j in range(3):
+    assert est.parents.tolist()[:2] == [-1, 0] and not est.prismatic.any()
+    for j in range(2):
         assert np.degrees(np.arccos(np.clip(abs(est.axes[j] @ axes[j]), -1, 1))) < 2.5, est.axes
         d = est.points_m[j] - points[j]
         assert np.linalg.norm(d - (d @ axes[j]) * axes[j]) < 0.01, est.points_m
-    # the flange's part, if any of it is explained, sits at the flange
-    assert est.part_radii_m[3] == 0.0 or abs(est.part_centres_m[3][0] - 0.25) < 0.03, est.part_centres_m
+    assert est.observed.tolist() == [True, True, False]
+    assert est.part_radii_m[3] == 0.0
+    # told to assume the serial chain, the flange's axis is the one that keeps its cylinder still
+    chain = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig(structure="chain"))
+    for j in range(3):
+        assert np.degrees(np.arccos(np.clip(abs(chain.axes[j] @ axes[j]), -1, 1))) < 2.5, chain.axes
+
+
+def _tree_clouds(q, parents, prismatic, axes, points, parts):
+    """Each pose's cloud of a kinematic tree (product of exponentials along each part's path)."""
+    clouds = []
+    for qi in q:
+        T = {-1: (np.eye(3), np.zeros(3))}
+        while len(T) <= len(parents):
+            for j, p in enumerate(parents):
+                if j not in T and p in T:
+                    R, t = T[p]
+                    if prismatic[j]:
+                        Rj, tj = np.eye(3), axes[j] * qi[j]
+                    else:
+                        Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
+                        tj = points[j] - Rj @ points[j]
+                    T[j] = (R @ Rj, R @ tj + t)
+        clouds.append(np.concatenate([parts[0]] + [parts[j + 1] @ T[j][0].T + T[j][1] for j in range(len(parents))]))
+    return np.stack(clouds)
+
+
+def test_a_branched_body_with_a_slide_listed_in_any_order():
+    """Two arms on a torso, one ending in a prismatic slide, the joints listed scrambled: every
+    joint's parent and type are found, and the axes."""
+    rng = np.random.default_rng(0)
+    # joint vector: [R_shoulder, L_slide, L_shoulder, R_elbow, L_elbow]
+    parents = [-1, 4, -1, 0, 2]
+    prismatic = [False, True, False, False, False]
+    axes = np.array([[0, 0, 1], [1, 0, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0]], float)
+    points = np.array([[-0.1, 0, 0.3], [0.35, 0, 0.3], [0.1, 0, 0.3], [-0.2, 0, 0.3], [0.25, 0, 0.3]])
+    parts = [_box_points(rng, (0, 0, 0.15), (0.08, 0.06, 0.15), 500),
+             _box_points(rng, (-0.15, 0, 0.3), (0.05, 0.03, 0.03), 250),    # right upper arm
+             _box_points(rng, (0.38, 0, 0.3), (0.03, 0.015, 0.015), 150),    # the slide
+             _box_points(rng, (0.17, 0, 0.3), (0.07, 0.03, 0.03), 300),     # left upper arm
+             _box_points(rng, (-0.28, 0, 0.26), (0.08, 0.02, 0.04), 300),   # right forearm
+             _box_points(rng, (0.3, 0, 0.3), (0.05, 0.025, 0.025), 250)]    # left forearm
+    lo = np.where(prismatic, -0.04, -1.5)
+    q = rng.uniform(lo, -lo, (600, 5))
+    clouds = _tree_clouds(q, parents, prismatic, axes, points, parts)
+    cfg = ChainInitConfig(screen_points=15000)
+    est = estimate_chain(clouds, q, clouds[:150], q[:150], cfg)
+    assert est.parents.tolist() == parents
+    assert est.prismatic.tolist() == prismatic
+    assert est.observed.all()
+    for j in range(5):
+        assert np.degrees(np.arccos(np.clip(abs(est.axes[j] @ axes[j]), -1, 1))) < 3.0, (j, est.axes)
+        if not prismatic[j]:
+            d = est.points_m[j] - points[j]
+            assert np.linalg.norm(d - (d @ axes[j]) * axes[j]) < 0.01, (j, est.points_m)

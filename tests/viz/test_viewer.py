@@ -180,6 +180,43 @@ def test_busy_port_and_remote_host_are_refused(wx200, oracle):
         SelfModelViewer(oracle, wx200, host="0.0.0.0", port=0)
 
 
+def test_the_mesher_draws_the_latest_request_coarse_then_fine():
+    """Requests made while a mesh is in hand replace each other; the last is drawn at the
+    preview resolution, then refined once the joints rest; an error is reported, not fatal."""
+    import threading
+    import time
+
+    from selfmodel.viz.viewer_mesher import MeshScheduler
+
+    drawn, errors, in_hand, release = [], [], threading.Event(), threading.Event()
+
+    def draw(q, resolution):
+        if q[0] < 0:
+            raise SelfModelError("no belief there")
+        drawn.append((float(q[0]), resolution))
+        in_hand.set()
+        release.wait(10)
+
+    m = MeshScheduler(draw, errors.append, preview_resolution=8, resolution=16, settle_s=0.05)
+    m.start()
+    m.request([1.0])
+    assert in_hand.wait(10)
+    m.request([2.0])
+    m.request([3.0])
+    release.set()
+    assert m.wait_idle(10)
+    assert drawn == [(1.0, 8), (3.0, 8), (3.0, 16)]
+    m.request([-1.0])
+    assert m.wait_idle(10) and [str(e) for e in errors] == ["no belief there"]
+    m.request([4.0])
+    assert m.wait_idle(10) and drawn[-2:] == [(4.0, 8), (4.0, 16)], "it keeps serving after an error"
+    m.stop()
+    assert m.stopped
+    m.request([5.0])
+    time.sleep(0.2)
+    assert drawn[-1] == (4.0, 16), "nothing is drawn after stop"
+
+
 def test_the_three_tasks_run_through_selfmodel_tasks(wx200):
     """touch-any, touch-ee and avoid from the panel, on the exact differentiable oracle: each
     answer is checked in the true geometry, and its trajectory plays through the sliders."""

@@ -26,6 +26,7 @@ from .._io import atomic_write_bytes, atomic_write_json
 from ..collect.rig import RigConfig
 from ..data import Dataset
 from ..data.collect_job import collect_dataset
+from ..data.format import MANIFEST
 from ..errors import SelfModelError
 from ..query.learned import LearnedSelfModel
 from ..robots.damage import Damage
@@ -71,7 +72,7 @@ def collect_case(intact_ds, damage, out: Path, poses: int, seed: int, workers: i
     if intact_ds.manifest.get("source", "sim") != "sim":
         raise SelfModelError(f"the damage experiment simulates the robot; {intact_ds.path} is a recording, not simulated data")
     out = Path(out)
-    if (out / "dataset.json").exists():
+    if (out / MANIFEST).exists():
         try:
             ds = Dataset(out)
             rec = ds.manifest
@@ -128,8 +129,8 @@ def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = Exp
                                     overwrite=True, progress=progress, log=lambda s: log(f"[{case}] {s}"))
         row["seconds"] = time.perf_counter() - t0
         result["cases"].append(row)
-    atomic_write_json(out / "experiment.json", result)
-    atomic_write_bytes(out / "experiment.md", experiment_text(result).encode())
+    atomic_write_json(out / RunFolder.DAMAGE_EXPERIMENT, result)
+    atomic_write_bytes(out / RunFolder.DAMAGE_EXPERIMENT_MD, experiment_text(result).encode())
     return result
 
 

@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from ..errors import SelfModelError
 from ..query.base import SelfModel
 from .detect import Calibration, DetectConfig, Detection, Observations, point_errors, prediction_errors, subsample
 
@@ -171,7 +172,8 @@ class Localization:
     region: str
     """In words: 'near the end effector', 'on the part moved by joint X (...)', 'on the base'."""
     last_moving_joint: int
-    """Index of the last joint of the chain that moves the attachment region (-1: none)."""
+    """Index of the moving joint farthest from the base along the kinematic tree: the attachment
+    region is on the part it moves (-1: none)."""
     moving_joints: tuple[str, ...]
     """The joints that move it."""
     unexplained_share: float
@@ -182,12 +184,36 @@ class Localization:
     """Centroid of the unexplained points, world metres (of the first localized observation)."""
 
 
-def _region_words(last: int, names: tuple[str, ...]) -> str:
+def _parents(model: SelfModel) -> list[int]:
+    """Each joint's parent joint in the model's kinematic tree (-1: the base). A model without a
+    tree (the paper's network) reads the joint vector as a serial chain, as it was trained."""
+    try:
+        return [s.parent for s in model.structure().joints]
+    except SelfModelError:
+        return list(range(-1, model.dof - 1))
+
+
+def _deepest(moving: list[int], parents: list[int]) -> int:
+    """The moving joint farthest from the base (-1: none): the part it moves is where the change is."""
+    def depth(j: int) -> int:
+        d = 0
+        while j >= 0:
+            j, d = parents[j], d + 1
+        return d
+
+    return max(moving, key=lambda j: (depth(j), j), default=-1)
+
+
+def _region_words(last: int, names: tuple[str, ...], parents: list[int]) -> str:
     if last < 0:
         return "on the base (moved by no joint)"
-    if last == len(names) - 1:
-        return "near the end effector"
-    return f"on the part moved by joint {names[last]} (between joints {names[last]} and {names[last + 1]})"
+    children = [k for k, p in enumerate(parents) if p == last]
+    leaves = [k for k in range(len(parents)) if k not in parents]
+    if not children:
+        if len(leaves) == 1:
+            return "near the end effector"
+        return f"at the end of the branch moved by joint {names[last]}"
+    return f"on the part moved by joint {names[last]} (between joints {names[last]} and {', '.join(names[k] for k in children)})"
 
 
 def localize(model: SelfModel, points_m: np.ndarray, q: np.ndarray, unexplained_m: float, cfg: IdentifyConfig, seed: int = 0) -> dict | None:
@@ -215,7 +241,7 @@ def localize(model: SelfModel, points_m: np.ndarray, q: np.ndarray, unexplained_
             qq[j] += sgn * math.radians(cfg.probe_deg)
             grow = max(grow, point_errors(model, A, qq).mean() - base)
         moved.append(grow > cfg.probe_m)
-    last = max([j for j in range(dof) if moved[j]], default=-1)
+    last = _deepest([j for j in range(dof) if moved[j]], _parents(model))
     return {"last": last, "moving": [j for j in range(dof) if moved[j]], "share": float(len(U) / len(P)),
             "reach_m": float(np.percentile(d, 95)), "centroid_m": U.mean(0).tolist()}
 
@@ -359,7 +385,7 @@ def identify(model: SelfModel, obs: Observations, detection: Detection, calibrat
         last = max(set(lasts), key=lasts.count)
         moving = sorted({k for l in locs if l["last"] == last for k in l["moving"]})
         loc = Localization(
-            region=_region_words(last, names),
+            region=_region_words(last, names, _parents(model)),
             last_moving_joint=last,
             moving_joints=tuple(names[k] for k in moving),
             unexplained_share=float(np.median([l["share"] for l in locs])),

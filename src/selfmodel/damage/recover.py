@@ -22,7 +22,9 @@ measured:
   in :mod:`selfmodel.damage.detect`): how well the belief explains what the cameras now see.
 
 Training time is the loop's own clock (``status.seconds``: optimization only); sample
-preparation and the evaluations are reported apart. ``RUN2/adapt.json`` keeps the curve.
+preparation and the evaluations are reported apart. ``RUN2/adapt.json`` keeps the curve; the
+folders it names (:data:`ADAPT_PATH_FIELDS`) are stored relative to ``RUN2``, so the runs and
+their data can move together (:func:`read_adapt` gives them back as paths of this machine).
 """
 
 from __future__ import annotations
@@ -50,6 +52,10 @@ from ..train.checkpoint import read_run
 from .detect import Observations, prediction_errors
 
 ADAPT_FILE = RunFolder.ADAPT
+#: The fields of ``adapt.json`` that name folders: the original run, the adapted run itself,
+#: the data adapted on and the evaluation data (stored relative to the adapted run; files
+#: written before that hold absolute paths, which still read).
+ADAPT_PATH_FIELDS = ("run", "adapted_run", "data", "eval_data")
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,8 @@ def adapt(
     """Fine-tune the run ``run`` on the training split of ``data`` into the new run ``out``.
 
     ``eval_data``: the dataset whose held-out poses measure the belief (default ``data``'s
-    test and val poses). Returns the record written to ``out/adapt.json``."""
+    test and val poses). Returns the record written to ``out/adapt.json`` (with absolute paths;
+    the file stores them relative to ``out``)."""
     run, out = Path(run), Path(out)
     rec = read_run(run)
     if cfg.epochs < 1 or cfg.report_every < 1:
@@ -251,7 +258,8 @@ def adapt(
     }
     if dmg is not None:
         dmg.close()
-    atomic_write_json(RunFolder(out).adapt, result)
+    folder = RunFolder(out)
+    atomic_write_json(folder.adapt, {**result, **{k: folder.relative_path(result[k]) for k in ADAPT_PATH_FIELDS}})
     return result
 
 
@@ -303,12 +311,22 @@ def text(result: dict) -> str:
 
 
 def read_adapt(run_dir: str | Path) -> dict:
-    p = RunFolder(run_dir).adapt
+    """The ``adapt.json`` of the adapted run ``run_dir``, its folders (:data:`ADAPT_PATH_FIELDS`)
+    as absolute paths taken from where ``run_dir`` is now (absolute ones, of older files, as
+    they are)."""
+    folder = RunFolder(run_dir)
+    p = folder.adapt
     try:
-        return json.loads(p.read_text())
+        rec = json.loads(p.read_text())
     except (OSError, ValueError) as e:
         raise SelfModelError(f"cannot read {p}: {e}") from None
+    if not isinstance(rec, dict):
+        raise SelfModelError(f"{p} is malformed: expected a JSON object")
+    for k in ADAPT_PATH_FIELDS:
+        if isinstance(rec.get(k), str) and rec[k]:
+            rec[k] = str(folder.resolve_path(rec[k]))
+    return rec
 
 
-__all__ = ["ADAPT_FILE", "AdaptConfig", "adapt", "belief_chamfer", "check_data_for_model", "poses_for_train_count",
-           "read_adapt", "steps_per_epoch", "text"]
+__all__ = ["ADAPT_FILE", "ADAPT_PATH_FIELDS", "AdaptConfig", "adapt", "belief_chamfer", "check_data_for_model",
+           "poses_for_train_count", "read_adapt", "steps_per_epoch", "text"]

@@ -21,6 +21,8 @@ from ..collect.rig import FusionConfig
 from ..errors import SelfModelError
 from ..robots import Robot
 from .format import Dataset
+from .ingest_job import ingest_recording, scene_bounds
+from .normals import orient_outward
 
 
 def _as_numpy(a: Any, what: str) -> np.ndarray:
@@ -86,8 +88,6 @@ class ArrayRecording:
                 "viewpoints_given": self.poses[0].viewpoint_m is not None}
 
     def observe(self, pose: ArrayPose, bounds_m, fusion: FusionConfig, rng: np.random.Generator):
-        from .ingest import orient_outward
-
         P = np.asarray(pose.points, dtype=np.float64)
         N = None if pose.normals is None else np.asarray(pose.normals, dtype=np.float64)
         P_out, N_out, nv = fuse_clouds(P, N, *bounds_m, fusion, rng, viewpoint_m=pose.viewpoint_m)
@@ -124,8 +124,6 @@ def ingest_arrays(
     NaN or infinite values and wrong shapes are refused (:class:`SelfModelError`) before
     anything is written; an existing dataset at ``out`` is replaced only with ``overwrite``,
     and only once the new one is complete."""
-    from .ingest import _bounds, ingest_recording
-
     own = isinstance(robot, str)
     if own:
         from ..robots import load_robot
@@ -133,7 +131,7 @@ def ingest_arrays(
         robot = load_robot(robot)
     try:
         poses = _poses(points_list, joints, robot, normals_list, ee_m, viewpoints_m)
-        bounds = _bounds(robot, bounds_m)
+        bounds = scene_bounds(robot, bounds_m)
         return ingest_recording(ArrayRecording(poses), "arrays", "ingest_arrays", out, robot,
                                 points_per_pose=points_per_pose, bounds=bounds, seed=seed, overwrite=overwrite,
                                 shard_size=shard_size, progress=progress)

@@ -28,6 +28,9 @@ from ..robots.damage import Damage
 from ..robots.robot import urdf_sha256
 from .format import (
     FORMAT,
+    MANIFEST,
+    SHARDS,
+    SPLIT,
     VERSION,
     Dataset,
     clean_temporary,
@@ -56,15 +59,15 @@ def prepare_output(out: Path, *, resume: bool, overwrite: bool) -> bool:
     if out.exists() and not out.is_dir():
         raise SelfModelError(f"output path exists and is not a folder: {out}")
     if out.is_dir():
-        has_manifest = (out / "dataset.json").exists()
+        has_manifest = (out / MANIFEST).exists()
         entries = [p for p in out.iterdir()]
         if has_manifest:
             read_manifest(out)  # refuse to touch something that only looks like a dataset
             if resume:
                 return True
             if overwrite:
-                shutil.rmtree(out / "shards", ignore_errors=True)
-                for f in ("dataset.json", "split.json"):
+                shutil.rmtree(out / SHARDS, ignore_errors=True)
+                for f in (MANIFEST, SPLIT):
                     (out / f).unlink(missing_ok=True)
                 return False
             raise SelfModelError(
@@ -276,7 +279,7 @@ def collect_dataset(
         check_compatible(old, manifest, out)
         clean_temporary(out)
     manifest["target_poses"] = max(int(poses), covered(out)) if resumed else int(poses)
-    _write_json(out / "dataset.json", manifest)
+    _write_json(out / MANIFEST, manifest)
 
     todo = missing_ranges(list_shards(out), poses, shard_size)
     done_before = poses - sum(e - s for s, e in todo)
@@ -328,7 +331,7 @@ def collect_dataset(
         if previous_term is not None:
             signal.signal(signal.SIGTERM, previous_term)
     n = covered(out)
-    _write_json(out / "split.json", make_split(n, seed))
+    _write_json(out / SPLIT, make_split(n, seed))
     return Dataset(out)
 
 

@@ -72,6 +72,8 @@ OPTIONAL_FIELDS = ("T_world_link", "camera")
 #: On-disk dtype of every shard file, by file stem.
 STORED_DTYPES = {"joints_rad": np.float64, "points_q": np.uint16, "normals_q": np.int8, "n_voxels": np.int32,
                  "ee_m": np.float64, "T_world_link": np.float32, "camera": np.uint8}
+#: The dataset folder's files: the manifest, the split and the folder of shards.
+MANIFEST, SPLIT, SHARDS = "dataset.json", "split.json", "shards"
 #: The file in each shard that holds the sha256 of its other files (written with the shard).
 CHECKSUMS = "sha256.json"
 CHECKSUM_FORMAT = "selfmodel-shard-checksums"
@@ -132,7 +134,7 @@ def write_shard(root: Path, start: int, arrays: dict[str, np.ndarray]) -> Path:
         if bad.any():
             raise SelfModelError(f"refusing to write pose {start + int(np.argmax(bad))}: its {k} contain NaN or infinity")
     quant = Quantizer.of(root)
-    shards = Path(root) / "shards"
+    shards = Path(root) / SHARDS
     final = shards / shard_name(start, start + P)
     tmp = None
     try:
@@ -200,7 +202,7 @@ def _sha256_file(path: Path) -> str:
 
 def clean_temporary(root: Path) -> None:
     """Remove leftovers of a killed writer (temporary shard folders)."""
-    shards = Path(root) / "shards"
+    shards = Path(root) / SHARDS
     if shards.is_dir():
         for p in shards.iterdir():
             if p.name.startswith(".tmp-"):
@@ -208,7 +210,7 @@ def clean_temporary(root: Path) -> None:
 
 
 def list_shards(root: Path) -> list[tuple[int, int, Path]]:
-    shards = Path(root) / "shards"
+    shards = Path(root) / SHARDS
     out = []
     if shards.is_dir():
         for p in shards.iterdir():
@@ -263,9 +265,9 @@ def make_split(n: int, seed: int) -> dict[str, list[int]]:
 # the manifest
 # ----------------------------------------------------------------------------------------
 def read_manifest(root: Path) -> dict:
-    m = read_json_record(root, "dataset.json", FORMAT, "dataset", ("robot", "normalizer", "link_names", "points_per_pose", "seed"))
+    m = read_json_record(root, MANIFEST, FORMAT, "dataset", ("robot", "normalizer", "link_names", "points_per_pose", "seed"))
     if m.get("version") != VERSION:
-        raise SelfModelError(f"{Path(root) / 'dataset.json'} has format version {m.get('version')}; this selfmodel reads version {VERSION}")
+        raise SelfModelError(f"{Path(root) / MANIFEST} has format version {m.get('version')}; this selfmodel reads version {VERSION}")
     return m
 
 
@@ -421,7 +423,7 @@ class Dataset:
     def split(self) -> dict[str, np.ndarray]:
         """Pose indices of the stored 90 / 5 / 5 split (restricted to the poses present)."""
         if self._split is None:
-            sp = self.path / "split.json"
+            sp = self.path / SPLIT
             if sp.exists():
                 try:
                     d = json.loads(sp.read_text())

@@ -58,7 +58,10 @@ from ..collect.rig import PIXEL_CENTER_OFFSET, FusionConfig, RigConfig, backproj
 from ..collect.table import TableConfig, TablePlane, check_body, fit_table, pool_points, stragglers
 from ..errors import SelfModelError
 from ..robots import Robot
-from .format import Dataset, read_manifest
+from .format import MANIFEST, Dataset, read_manifest
+from .ingest_depth import parse_camera
+from .ingest_job import ingest_recording, scene_bounds
+from .normals import orient_outward
 
 #: Depth image encodings: numpy dtype and metres per unit (REP 118).
 DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {"16UC1": ("u2", 0.001), "mono16": ("u2", 0.001), "32FC1": ("f4", 1.0)}
@@ -150,7 +153,7 @@ class FrameSource:
     T_world_frame: np.ndarray
     """(4, 4) frame-to-world transform."""
     camera: Any = None
-    """For depth: the :class:`~selfmodel.data.ingest.IngestCamera` (intrinsics + extrinsics)."""
+    """For depth: the :class:`~selfmodel.data.ingest_depth.IngestCamera` (intrinsics + extrinsics)."""
     record: dict = field(default_factory=dict)
     """What the manifest stores about it."""
 
@@ -671,8 +674,6 @@ class RosbagRecording:
         return tf
 
     def _sources(self, topics: list[str], firsts: dict[str, Any], by_type: dict[str, list[str]]) -> dict[str, FrameSource]:
-        from .ingest import DepthRecording
-
         if self.config.rig is not None:
             rig = RigConfig.from_json(self.config.rig)
             if len(rig.cameras) != len(topics):
@@ -732,7 +733,7 @@ class RosbagRecording:
             if self.config.rig is not None:
                 rc = rig.cameras[topics.index(t)]
                 entry.update(near_m=rc.near_m, far_m=rc.far_m)
-            cam = DepthRecording._camera(entry, f"camera {t}")
+            cam = parse_camera(entry, f"camera {t}")
             rec = {**cam.record, "frame_id": fid, "encoding": str(img.encoding),
                    "camera_info_cx_cy": [float(K[2]), float(K[5])]}
             sources[t] = FrameSource(t, "depth", fid, cam.T_world_camera, cam, rec)
@@ -873,8 +874,6 @@ class RosbagRecording:
         return self._fuse_clouds(world, drops, bounds_m, fusion, rng)
 
     def _fuse_clouds(self, world: dict, drops: dict, bounds_m, fusion: FusionConfig, rng: np.random.Generator):
-        from .ingest import orient_outward
-
         lo, hi = np.asarray(bounds_m[0], float), np.asarray(bounds_m[1], float)
         pts, nrm, eye = [], [], []
         for t, (P, N) in world.items():
@@ -994,21 +993,19 @@ def ingest_rosbag(
     progress: bool = True,
 ) -> Dataset:
     """Ingest a ROS 1 or ROS 2 bag as a dataset at ``out`` (see the module docstring); the
-    staging and publishing are :func:`~selfmodel.data.ingest.ingest_recording`'s, so a
+    staging and publishing are :func:`~selfmodel.data.ingest_job.ingest_recording`'s, so a
     failure leaves an existing dataset as it was. What was skipped or removed is stored
     under the manifest's ``ingest`` entry (:func:`report_lines` words it)."""
-    from .ingest import _bounds, ingest_recording
-
     config = config or RosbagConfig()
     out = Path(out)
     if shard_size < 1:
         raise SelfModelError(f"shard size must be at least 1; got {shard_size}")
     if points_per_pose is not None and points_per_pose < 1:
         raise SelfModelError(f"--points must be at least 1; got {points_per_pose}")
-    if out.is_dir() and (out / "dataset.json").exists() and not overwrite:  # before reading a long bag
+    if out.is_dir() and (out / MANIFEST).exists() and not overwrite:  # before reading a long bag
         read_manifest(out)
         raise SelfModelError(f"a dataset already exists at {out}; use --overwrite to replace it")
-    bounds = _bounds(robot, bounds_m)
+    bounds = scene_bounds(robot, bounds_m)
     recording = RosbagRecording(src, robot, config, bounds, seed)
     try:
         return ingest_recording(recording, "rosbag", str(Path(src).resolve()), out, robot,

@@ -1,18 +1,22 @@
-"""The fast self-model: a union of rigid parts moved by a learned kinematic chain.
+"""The fast self-model: a union of rigid parts moved by a learned kinematic tree.
 
 Assumptions (what the model knows, and what it does not):
-- it knows that the body is a serial chain of revolute joints, one per entry of the joint
-  vector, in that order, and that each joint carries everything after it;
-- it does NOT know where the joints are, which way their axes point, or any part's shape:
-  the joint axes and points (a twist per joint, as in the product-of-exponentials formula)
-  and one signed-distance network per part are learned from joint angles and observed
-  clouds only.
+- it knows that the body is a tree of rigid parts joined by one revolute or prismatic joint
+  per entry of the joint vector;
+- it does NOT know which joint carries which, whether a joint turns or slides, where the
+  joints are, which way their axes point, or any part's shape: the tree and the joint types
+  are found from joint values and observed clouds before training
+  (:mod:`selfmodel.train.chain_init`), and the joint axes and points (a twist per joint, as in
+  the product-of-exponentials formula) and one signed-distance network per part are learned
+  from them.
 
-Part 0 is the static base; part k (1..dof) moves with joints 1..k. At joint angles q
-(radians) part k has pose ``T_k(q) = exp(xi_1 q_1) ... exp(xi_k q_k)`` (its frame is the
-world frame at q = 0), and the body's SDF is the minimum over parts of each part's SDF at
-the point brought back to that part's home frame. Per-pose work (the chain) is done once
-per pose; per-point work is one small MLP per part, batched over parts.
+Part 0 is the static base; part j + 1 moves with joint j and with every joint on its path
+from the base. At joint values q (radians; metres for a prismatic joint) part k has pose
+``T_k(q) = exp(xi_a q_a) ... exp(xi_j q_j)`` along that path (its frame is the world frame at
+q = 0), and the body's SDF is the minimum over parts of each part's SDF at the point brought
+back to that part's home frame. A serial chain is the tree whose joint j carries joint j + 1.
+Per-pose work (the tree) is done once per pose; per-point work is one small MLP per part,
+batched over parts.
 
 Everything here works in network units (see :class:`selfmodel.normalizer.Normalizer`): the
 point map is isotropic, so rigid motions and distances carry over unchanged.
@@ -44,8 +48,8 @@ class FastConfig:
     """0: hard minimum over parts (exact union). > 0: soft minimum with this sharpness (in
     1 / network units); biases distances by up to ln(parts) / sharpness."""
     kinematics: str = "chain"
-    """'chain': a learned serial chain of revolute joints (an axis and a point per joint),
-    started from :mod:`selfmodel.train.chain_init`; 'mlp': each part's pose is a small network
+    """'chain': a learned kinematic tree of revolute and prismatic joints (an axis and a point
+    per joint; the tree and the types found by :mod:`selfmodel.train.chain_init`); 'mlp': each part's pose is a small network
     of (sin q, cos q) (no chain assumed; much less accurate, kept for comparison)."""
     parts: int = 0
     """Rigid parts (0: dof + 1)."""
@@ -72,46 +76,107 @@ def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
 
 
 class ChainKinematics(nn.Module):
-    """Learned revolute chain: a unit axis and a point on the axis per joint (home frame)."""
+    """Learned kinematic tree of revolute and prismatic joints: per joint a unit axis, a point
+    on the axis (revolute), its parent joint and its type (home frame = world at q = 0).
 
-    def __init__(self, dof: int, generator: torch.Generator | None = None):
+    Part ``j + 1`` is carried by joint ``j``, which is carried by part ``parent[j] + 1`` (part 0:
+    the static base). A revolute joint turns its part about the line through ``point`` along
+    ``axis``; a prismatic one slides it along ``axis``. The part poses are the products of
+    exponentials along each part's path from the base, so a serial chain (``parent[j] = j - 1``,
+    the default) is the special case. The tree and the types are buffers (stored with the
+    weights, set from :mod:`selfmodel.train.chain_init`, not learned by gradient); the axes and
+    points are parameters.
+    """
+
+    def __init__(self, dof: int, generator: torch.Generator | None = None, net_per_metre: float = 1.0):
         super().__init__()
         self.dof = dof
         a = torch.randn(dof, 3, generator=generator)
         self.axis_raw = nn.Parameter(a / a.norm(dim=-1, keepdim=True))
         self.point = nn.Parameter(0.05 * torch.randn(dof, 3, generator=generator))
-        # each joint turns by gain * q + offset: 1 and 0 for a healthy robot (kept fixed in
+        # each joint moves by gain * q + offset: 1 and 0 for a healthy robot (kept fixed in
         # training from scratch); fine-tuning on a changed body learns them (a stuck motor:
         # gain 0, offset its angle; a shifted encoder: an offset)
         self.angle_gain = nn.Parameter(torch.ones(dof))
         self.angle_offset = nn.Parameter(torch.zeros(dof))
-        self._register_load_state_dict_pre_hook(self._fill_calibration)
+        self.register_buffer("parent", torch.arange(dof) - 1)
+        self.register_buffer("prismatic", torch.zeros(dof, dtype=torch.bool))
+        self.register_buffer("observed", torch.ones(dof, dtype=torch.bool))
+        # a prismatic joint's value is in metres; the poses are in network units
+        self.register_buffer("net_per_metre", torch.tensor(float(net_per_metre)))
+        self._order: tuple[tuple[int, ...], tuple[int, ...]] | None = None
+        self._register_load_state_dict_pre_hook(self._fill_defaults)
 
-    def _fill_calibration(self, state_dict, prefix, *args, **kwargs) -> None:
-        """Weights saved before the gains existed load as a healthy robot (gain 1, offset 0)."""
+    def _fill_defaults(self, state_dict, prefix, *args, **kwargs) -> None:
+        """Weights saved before gains or trees existed load as a healthy serial revolute chain."""
         state_dict.setdefault(prefix + "angle_gain", torch.ones(self.dof))
         state_dict.setdefault(prefix + "angle_offset", torch.zeros(self.dof))
+        state_dict.setdefault(prefix + "parent", torch.arange(self.dof) - 1)
+        state_dict.setdefault(prefix + "prismatic", torch.zeros(self.dof, dtype=torch.bool))
+        state_dict.setdefault(prefix + "observed", torch.ones(self.dof, dtype=torch.bool))
+        state_dict.setdefault(prefix + "net_per_metre", self.net_per_metre.clone())
+        self._order = None
 
     def calibration_parameters(self) -> list[nn.Parameter]:
         return [self.angle_gain, self.angle_offset]
+
+    @torch.no_grad()
+    def set_tree(self, parents, prismatic, observed=None) -> None:
+        """Set the tree (parent joint of each joint, -1: the base), the joint types and which
+        joints were seen to move anything."""
+        par = torch.as_tensor(np.asarray(parents, np.int64))
+        pri = torch.as_tensor(np.asarray(prismatic, bool))
+        self.observed.copy_(torch.as_tensor(np.ones(self.dof, bool) if observed is None else np.asarray(observed, bool)))
+        if par.shape != (self.dof,) or pri.shape != (self.dof,):
+            raise ValueError(f"a tree of {self.dof} joints needs {self.dof} parents and types")
+        self.parent.copy_(par)
+        self.prismatic.copy_(pri)
+        self._order = None
+        self.order()
+
+    def order(self) -> tuple[int, ...]:
+        """The joints, each after its parent (checked: the parents must form a tree)."""
+        key = tuple(int(x) for x in self.parent.tolist())
+        if self._order is None or self._order[0] != key:
+            done, order = {-1}, []
+            while len(order) < self.dof:
+                ready = [j for j in range(self.dof) if j not in done and key[j] in done]
+                if not ready:
+                    raise ValueError(f"the joints' parents {list(key)} do not form a tree")
+                order += ready
+                done.update(ready)
+            self._order = (key, tuple(order))
+        return self._order[1]
 
     @property
     def axis(self) -> torch.Tensor:
         return self.axis_raw / self.axis_raw.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
     def forward(self, q_rad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Part poses for joint angles (B, dof): rotations (B, K, 3, 3) and translations
-        (B, K, 3) mapping part-frame points to the world, K = dof + 1 (part 0: identity)."""
+        """Part poses for joint values (B, dof) (radians; metres for prismatic joints):
+        rotations (B, K, 3, 3) and translations (B, K, 3) mapping part-frame points to the
+        world, K = dof + 1 (part 0: identity)."""
         B = q_rad.shape[0]
         q_rad = q_rad * self.angle_gain + self.angle_offset
-        Rj = axis_angle_matrix(self.axis.expand(B, -1, -1), q_rad)  # (B, dof, 3, 3)
+        a = self.axis.expand(B, -1, -1)
+        Rj = axis_angle_matrix(a, q_rad)  # (B, dof, 3, 3)
         p = self.point.expand(B, -1, -1)
         tj = p - (Rj @ p.unsqueeze(-1)).squeeze(-1)  # rotation about the line through p
-        R = [torch.eye(3, dtype=q_rad.dtype, device=q_rad.device).expand(B, 3, 3)]
-        t = [torch.zeros(B, 3, dtype=q_rad.dtype, device=q_rad.device)]
-        for j in range(self.dof):
-            R.append(R[-1] @ Rj[:, j])
-            t.append((R[-2] @ tj[:, j].unsqueeze(-1)).squeeze(-1) + t[-1])
+        if bool(self.prismatic.any()):
+            pri = self.prismatic.view(1, -1, 1)
+            eye = torch.eye(3, dtype=Rj.dtype, device=Rj.device)
+            Rj = torch.where(pri.unsqueeze(-1), eye, Rj)
+            tj = torch.where(pri, a * (q_rad * self.net_per_metre).unsqueeze(-1), tj)
+        R: list = [None] * (self.dof + 1)
+        t: list = [None] * (self.dof + 1)
+        R[0] = torch.eye(3, dtype=q_rad.dtype, device=q_rad.device).expand(B, 3, 3)
+        t[0] = torch.zeros(B, 3, dtype=q_rad.dtype, device=q_rad.device)
+        order = self.order()
+        parent = self._order[0]
+        for j in order:
+            k = parent[j] + 1
+            R[j + 1] = R[k] @ Rj[:, j]
+            t[j + 1] = (R[k] @ tj[:, j].unsqueeze(-1)).squeeze(-1) + t[k]
         return torch.stack(R, 1), torch.stack(t, 1)
 
 
@@ -204,6 +269,19 @@ class PartShapes(nn.Module):
                 h = torch.nn.functional.silu(h)
         return h[:, 0].float()
 
+    def single(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """SDF (M,) of part ``k`` alone at its part-frame points (M, 3) (as :meth:`forward`)."""
+        ball = (x - self.bound_center[k]).norm(dim=-1) - self.radius()[k]
+        reach = self.cfg.residual_reach
+        if reach <= 0:
+            return ball + self._mlp(k, x)
+        t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
+        w = t * t * (3.0 - 2.0 * t)
+        idx = (ball < 2.0 * reach).nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return ball
+        return ball.index_add(0, idx, w.index_select(0, idx) * self._mlp(k, x.index_select(0, idx)))
+
     def forward(self, x_part: torch.Tensor) -> torch.Tensor:
         """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points.
 
@@ -248,7 +326,7 @@ class FastSDFNet(nn.Module):
         if cfg.kinematics == "chain":
             if self.parts != self.dof + 1:
                 raise ValueError("the 'chain' kinematics has one part per joint plus the base")
-            self.chain = ChainKinematics(self.dof, g)
+            self.chain = ChainKinematics(self.dof, g, normalizer.distance_to_net(1.0))
         elif cfg.kinematics == "mlp":
             torch.manual_seed(seed)
             self.chain = PoseMLP(self.dof, self.parts, cfg.kin_hidden, g)
@@ -289,12 +367,33 @@ class FastSDFNet(nn.Module):
         return self.combine(self.part_sdf(x_net, R, t))
 
     @torch.no_grad()
+    def structure(self, joint_names, normalizer: Normalizer):
+        """The learned tree as a :class:`selfmodel.model.structure.KinematicStructure` (world
+        metres at q = 0). Raises ValueError for the 'mlp' kinematics (it has no joints)."""
+        from .structure import structure_from_arrays
+
+        if self.cfg.kinematics != "chain":
+            raise ValueError("the 'mlp' kinematics has no joints to describe")
+        ch = self.chain
+        axes = ch.axis.detach().cpu().double().numpy()
+        points = normalizer.points_to_world(ch.point.detach().cpu().double().numpy())
+        # any point of a revolute axis is as good; the one nearest the part it moves reads best
+        centres = normalizer.points_to_world(self.shapes.bound_center.detach().cpu().double().numpy()[1:, 0])
+        points = points + axes * np.sum((centres - points) * axes, 1, keepdims=True)
+        pri = ch.prismatic.cpu().numpy()
+        points[pri] = centres[pri]  # a slide has no line: its part's centre
+        return structure_from_arrays(
+            joint_names, ch.parent.cpu().numpy(), ch.prismatic.cpu().numpy(), axes, points, normalizer.q_lower_rad, normalizer.q_upper_rad, ch.observed.cpu().numpy(),
+            ch.angle_gain.detach().cpu().double().numpy(), ch.angle_offset.detach().cpu().double().numpy())
+
+    @torch.no_grad()
     def init_from_chain(self, est, normalizer: Normalizer) -> None:
         """Start from a :class:`selfmodel.train.chain_init.ChainEstimate` (world metres): the
         chain's axes and points, and each part's ball at its explained points."""
         if self.cfg.kinematics != "chain":
             raise ValueError("init_from_chain needs the 'chain' kinematics")
         f32 = dict(dtype=torch.float32, device=self.shapes.bound_center.device)
+        self.chain.set_tree(est.parents, est.prismatic, est.observed)
         self.chain.axis_raw.copy_(torch.as_tensor(est.axes, **f32))
         self.chain.point.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.points_m)), **f32))
         self.shapes.bound_center.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.part_centres_m)), **f32)[:, None])

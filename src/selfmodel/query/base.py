@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ..errors import SelfModelError
+from ..model.structure import KinematicStructure
 from ..robots.robot import RobotSpec
 from .meshing import mesh_from_sdf
 
@@ -164,6 +165,23 @@ class SelfModel(abc.ABC):
             raise SelfModelError("margin must be finite")
         d = self.sdf(points_world_m, joints_rad)
         return d <= margin
+
+    def structure(self) -> KinematicStructure:
+        """The model's kinematic tree (parent, type, axis and point of every joint; see
+        :mod:`selfmodel.model.structure`). Models without learned joints raise
+        :class:`SelfModelError`."""
+        raise SelfModelError(f"{type(self).__name__} has no kinematic structure to describe")
+
+    @property
+    def parts(self) -> int:
+        """How many rigid parts :meth:`part_sdf` answers for (0: the model has no parts)."""
+        return 0
+
+    def part_sdf(self, points_home_m: Any, part: int) -> np.ndarray | torch.Tensor:
+        """SDF (N,) metres of one rigid part alone at its points (N, 3) in its home frame
+        (the world frame at q = 0; part 0 is the base, part j + 1 is moved by joint j).
+        numpy in -> numpy out, torch in -> torch out. Models without parts raise."""
+        raise SelfModelError(f"{type(self).__name__} has no rigid parts")
 
     def kinematic_features(self, joints_rad: Any) -> np.ndarray | torch.Tensor:
         """The model's features of a pose: (dof,) -> (F,); (B, dof) -> (B, F).

@@ -21,6 +21,9 @@ mean |belief SDF| on each part of the split); for a model with an error bound
 (:func:`bound_metrics`, over the SDF-error points): ``bound_coverage`` (share with |true -
 predicted| <= bound), ``bound_mean`` (m), and both for the seen and the unseen surface
 (``bound_coverage_seen``, ``bound_mean_unseen``, ...).
+
+:func:`structure_errors` scores a learned kinematic tree against the true one (joint types,
+parents, axis angles, axis-line distances); it is a diagnostic: nothing trains on it.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import torch
 from .._io import atomic_write_bytes, atomic_write_json
 from ..data import Dataset
 from ..errors import SelfModelError
+from ..model.structure import KinematicStructure
 from ..run import RunFolder
 from .learned import LearnedSelfModel
 from .meshing import model_mesh
@@ -113,6 +117,93 @@ def bound_metrics(err_m: np.ndarray, bound_m: np.ndarray, base_points_m: np.ndar
         out[f"bound_coverage_{name}"] = float(ok[m].mean()) if m.any() else float("nan")
         out[f"bound_mean_{name}"] = float(bound_m[m].mean()) if m.any() else float("nan")
     return out
+
+
+def _unit_axes(st: KinematicStructure, which: str) -> dict[str, np.ndarray]:
+    out = {}
+    for s in st.joints:
+        a = np.asarray(s.axis, dtype=np.float64)
+        n = float(np.linalg.norm(a)) if a.shape == (3,) and np.all(np.isfinite(a)) else 0.0
+        if not n > 0:
+            raise SelfModelError(f"joint {s.name!r} of the {which} structure has no direction (axis {s.axis})")
+        out[s.name] = a / n
+    return out
+
+
+def _parent_names(st: KinematicStructure, which: str) -> dict[str, str | None]:
+    names = [s.name for s in st.joints]
+    out = {}
+    for s in st.joints:
+        if isinstance(s.parent, bool) or not isinstance(s.parent, (int, np.integer)) or not -1 <= s.parent < len(names) \
+                or s.parent == names.index(s.name):
+            raise SelfModelError(f"joint {s.name!r} of the {which} structure has parent {s.parent!r}: expected -1 (the "
+                                 f"base) or the index of another of its {len(names)} joints")
+        out[s.name] = None if s.parent == -1 else names[s.parent]
+    for name in names:  # every joint reaches the base
+        up, steps = out[name], 0
+        while up is not None and steps <= len(names):
+            up, steps = out[up], steps + 1
+        if up is not None:
+            raise SelfModelError(f"the {which} structure is not a tree: joint {name!r} never reaches the base")
+    return out
+
+
+def structure_errors(learned: KinematicStructure, true: KinematicStructure) -> dict:
+    """A learned kinematic tree scored against the true one (e.g. the URDF's,
+    :meth:`selfmodel.query.OracleSelfModel.structure`), joint by joint, matched by name (so
+    the two may list their joints in different orders).
+
+    Returns ``{"joints": [...], "totals": {...}}``. Per joint, in the true structure's order:
+    ``name``; ``kind`` / ``true_kind`` and ``type_right``; ``parent`` / ``true_parent`` (the
+    parent joint's NAME, None for the base) and ``parent_right``; ``axis_deg``, the angle
+    between the axis lines (sign-free: a flipped axis is 0 deg); ``line_mm``, the distance from
+    the true joint's point to the learned axis line in mm when both call the joint revolute
+    (None otherwise: a prismatic joint has no line); ``observed``, the learned flag. Totals:
+    ``dof``; ``types_right`` and ``parents_right`` (shares of all joints, 0-1); ``axis_deg_max``
+    / ``axis_deg_mean`` and ``line_mm_max`` / ``line_mm_mean`` over the joints the learned
+    structure marks observed (an unobserved joint's axis is not known, not guessed; None
+    when there is none); ``unobserved`` (the names of the others).
+
+    Both must be :class:`~selfmodel.model.structure.KinematicStructure` over the same joint
+    names with valid parents; anything else raises :class:`SelfModelError`."""
+    for st, which in ((learned, "learned"), (true, "true")):
+        if not isinstance(st, KinematicStructure):
+            raise SelfModelError(f"the {which} structure must be a KinematicStructure; got {type(st).__name__}")
+        names = [s.name for s in st.joints]
+        if not names:
+            raise SelfModelError(f"the {which} structure has no joints")
+        if len(set(names)) != len(names):
+            raise SelfModelError(f"the {which} structure names a joint twice: {', '.join(names)}")
+    if {s.name for s in learned.joints} != {s.name for s in true.joints}:
+        raise SelfModelError(f"the structures are of other joints: learned {', '.join(s.name for s in learned.joints)}; "
+                             f"true {', '.join(s.name for s in true.joints)}")
+    la, ta = _unit_axes(learned, "learned"), _unit_axes(true, "true")
+    lp, tp = _parent_names(learned, "learned"), _parent_names(true, "true")
+    lj = {s.name: s for s in learned.joints}
+    rows = []
+    for t in true.joints:
+        s = lj[t.name]
+        angle = float(np.degrees(np.arccos(np.clip(abs(float(la[t.name] @ ta[t.name])), 0.0, 1.0))))
+        line = None
+        if s.kind == "revolute" and t.kind == "revolute":
+            v = np.asarray(t.point_m, np.float64) - np.asarray(s.point_m, np.float64)
+            line = float(np.linalg.norm(v - la[t.name] * float(v @ la[t.name]))) * 1e3
+        rows.append({"name": t.name, "kind": s.kind, "true_kind": t.kind, "type_right": s.kind == t.kind,
+                     "parent": lp[t.name], "true_parent": tp[t.name], "parent_right": lp[t.name] == tp[t.name],
+                     "axis_deg": angle, "line_mm": line, "observed": bool(s.observed)})
+    seen = [r for r in rows if r["observed"]]
+    lines = [r["line_mm"] for r in seen if r["line_mm"] is not None]
+    totals = {
+        "dof": len(rows),
+        "types_right": sum(r["type_right"] for r in rows) / len(rows),
+        "parents_right": sum(r["parent_right"] for r in rows) / len(rows),
+        "axis_deg_max": max((r["axis_deg"] for r in seen), default=None),
+        "axis_deg_mean": float(np.mean([r["axis_deg"] for r in seen])) if seen else None,
+        "line_mm_max": max(lines, default=None),
+        "line_mm_mean": float(np.mean(lines)) if lines else None,
+        "unobserved": [r["name"] for r in rows if not r["observed"]],
+    }
+    return {"joints": rows, "totals": totals}
 
 
 def check_compatible(model: LearnedSelfModel, ds: Dataset) -> None:
@@ -256,4 +347,4 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "surface_metrics"]
+__all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "structure_errors", "surface_metrics"]

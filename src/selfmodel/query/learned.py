@@ -9,6 +9,7 @@ import torch
 
 from ..errors import SelfModelError
 from ..model.registry import build_model
+from ..model.structure import KinematicStructure
 from ..normalizer import Normalizer
 from ..robots.robot import RobotSpec
 from ..run import RunFolder, RunRecord
@@ -113,6 +114,37 @@ class LearnedSelfModel(SelfModel):
         d = self.normalizer.distance_to_world(d_net.to(p_world.dtype)) + outside
         b = self.normalizer.distance_to_world(self.evidence.bound(g, d_net)).to(p_world.dtype)
         return d, b
+
+    def structure(self) -> KinematicStructure:
+        if self.preset != "fast":
+            raise SelfModelError(f"a {self.preset}-preset model has no parts or joints (the paper's network is one "
+                                 "black box): train the fast preset for a kinematic structure")
+        try:
+            return self.net.structure(self.joint_names, self.normalizer)
+        except ValueError as e:
+            raise SelfModelError(str(e)) from None
+
+    @property
+    def parts(self) -> int:
+        return int(self.net.parts) if self.preset == "fast" else 0
+
+    def part_sdf(self, points_home_m, part: int):
+        if self.preset != "fast":
+            raise SelfModelError(f"a {self.preset}-preset model has no rigid parts")
+        if not isinstance(part, (int, np.integer)) or not 0 <= int(part) < self.parts:
+            raise SelfModelError(f"part must be an integer in 0..{self.parts - 1}; got {part!r}")
+        p = self._to_tensor(points_home_m, "points")
+        if p.ndim != 2 or p.shape[-1] != 3:
+            raise SelfModelError(f"points must have shape (N, 3); got {tuple(p.shape)}")
+        if not torch.isfinite(p).all():
+            raise SelfModelError("points contain NaN or infinity")
+        ref = points_home_m if isinstance(points_home_m, torch.Tensor) else None
+        x = self.normalizer.points_to_net(p.to(self.device).double()).float()
+        with torch.no_grad() if ref is None or not ref.requires_grad else torch.enable_grad():
+            d = self.normalizer.distance_to_world(self.net.shapes.single(int(part), x).double())
+        if ref is None:
+            return d.cpu().numpy()
+        return d.to(device=ref.device, dtype=ref.dtype if ref.is_floating_point() else torch.float64)
 
     def _move_to(self, device: torch.device) -> None:
         if self.evidence is not None:

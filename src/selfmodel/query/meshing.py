@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from .._io import atomic_write_bytes
 from ..errors import SelfModelError
+from ..run import RunFolder
 
 if TYPE_CHECKING:
     from .base import SelfModel
@@ -141,7 +142,7 @@ def write_interpolation(model: SelfModel, q_from_rad, q_to_rad, out_dir, poses: 
     if isinstance(poses, bool) or not isinstance(poses, (int, np.integer)) or poses < 2:
         raise SelfModelError(f"an interpolation needs at least 2 poses; got {poses!r}")
     out = Path(out_dir)
-    paths = [out / f"step_{k:02d}.ply" for k in range(poses)]
+    paths = [out / RunFolder.INTERPOLATION_STEP.format(k=k) for k in range(poses)]
     for path in paths:
         if path.exists():
             raise SelfModelError(f"output file exists: {path}")

@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._quiet import import_pybullet
 from ..errors import SelfModelError
+from ..model.structure import KinematicStructure, structure_from_arrays
 from ..robots.kinematics import TorchKinematics
 from ..robots.robot import Robot, RobotSpec
 from .base import SelfModel
@@ -364,6 +366,42 @@ def cached_mesh_sdf_grid(
 
 
 # ----------------------------------------------------------------------------------------
+def urdf_structure(robot: Robot) -> KinematicStructure:
+    """The TRUE kinematic tree of ``robot``'s active joints, read from its URDF as PyBullet loads
+    it: ground truth for scoring a learned structure (a learned model never sees it).
+
+    Per active joint (joint-vector order): its parent, the nearest active joint among its
+    ancestors in the URDF tree (fixed and held joints in between are skipped; -1: none, the
+    joint rides on the base); its type; its axis in the world frame at q = 0 (held joints at
+    their held values); the joint origin as its point (for a revolute joint a point on the
+    axis); the robot's joint limits; ``observed`` True. What :meth:`OracleSelfModel.structure`
+    returns."""
+    pb, _ = import_pybullet()
+    body, cid = robot.body_id, robot.client_id
+    info = [pb.getJointInfo(body, j, physicsClientId=cid) for j in range(pb.getNumJoints(body, physicsClientId=cid))]
+    index = {ji[1].decode(): j for j, ji in enumerate(info)}
+    position = {index[name]: k for k, name in enumerate(robot.joint_names)}  # PyBullet joint -> place in q
+    T0 = robot.link_transforms(np.zeros(robot.dof))  # link k + 1 is PyBullet link k: joint k's child
+    parents, prismatic, axes, points = [], [], [], []
+    for name in robot.joint_names:
+        j = index[name]
+        if info[j][2] not in (pb.JOINT_REVOLUTE, pb.JOINT_PRISMATIC):
+            raise SelfModelError(f"joint {name!r} of {robot.spec.urdf_path} is neither revolute nor prismatic")
+        a_local = np.asarray(info[j][13], dtype=np.float64)
+        if not np.linalg.norm(a_local) > 0:
+            raise SelfModelError(f"joint {name!r} of {robot.spec.urdf_path} has a zero axis")
+        link = info[j][16]  # the parent link of joint j; PyBullet link a is the child of joint a
+        while link >= 0 and link not in position:
+            link = info[link][16]
+        parents.append(position[link] if link >= 0 else -1)
+        prismatic.append(info[j][2] == pb.JOINT_PRISMATIC)
+        axes.append(T0[j + 1, :3, :3] @ (a_local / np.linalg.norm(a_local)))
+        points.append(T0[j + 1, :3, 3])
+    return structure_from_arrays(robot.joint_names, parents, prismatic, axes, points, robot.q_lower_rad,
+                                 robot.q_upper_rad, np.ones(robot.dof, dtype=bool))
+
+
+# ----------------------------------------------------------------------------------------
 @dataclass
 class _PrimitiveGroup:
     """All primitive shapes of one kind, stacked."""
@@ -520,6 +558,12 @@ class OracleSelfModel(SelfModel):
     def _kinematic_features(self, q: torch.Tensor) -> torch.Tensor:
         T_world_link = self.link_transforms(q)
         return T_world_link[..., :3, :].reshape(q.shape[0], -1)
+
+    def structure(self) -> KinematicStructure:
+        """The robot's TRUE tree of active joints from its URDF (:func:`urdf_structure`): ground
+        truth for scoring a learned model's :meth:`~SelfModel.structure`
+        (:func:`selfmodel.query.evaluate.structure_errors`)."""
+        return urdf_structure(self.robot)
 
     @property
     def has_bound(self) -> bool:

@@ -306,6 +306,7 @@ class DamagedRobot:
                 fixed_joint_values=spec.fixed_joint_values,
                 bounds_m=(tuple(map(float, self.bounds_m[0])), tuple(map(float, self.bounds_m[1]))),
                 builtin=False,
+                base_position_m=spec.base_position_m,
             )
             self.body = Robot(bspec)
             self._own_body = True

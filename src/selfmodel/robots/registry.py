@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -13,6 +14,14 @@ ASSETS = Path(__file__).parent / "assets"
 
 #: The paper's scene bounds for the WidowX 200, world metres.
 WX200_BOUNDS_M = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
+
+#: Where the Unitree A1's trunk is held (fixed), world metres. Every point of a leg lies within
+#: 0.505 m of its hip joint in any configuration (the offsets between the joint frames plus the
+#: link's radius, summed down the leg; the lowest point actually reached is 0.39 m below the
+#: trunk), and the hips are level with the trunk's frame, so no foot reaches the floor (z = 0)
+#: within the joint limits. The rig fitted to the A1's derived bounds looks at about this height.
+A1_BASE_POSITION_M = (0.0, 0.0, 0.55)
+A1_LEGS = ("FR", "FL", "RR", "RL")
 
 
 def _pybullet_data(rel: str) -> str:
@@ -54,10 +63,25 @@ def _builtin_specs() -> dict[str, RobotSpec]:
             ee_link="link6",
             builtin=True,
         ),
+        "panda_hand": RobotSpec(
+            name="panda_hand",
+            urdf_path=_pybullet_data("franka_panda/panda.urdf"),
+            active_joints=(*(f"panda_joint{i}" for i in range(1, 8)), "panda_finger_joint1", "panda_finger_joint2"),
+            ee_link="panda_grasptarget",
+            builtin=True,
+        ),
+        "a1": RobotSpec(
+            name="a1",
+            urdf_path=_pybullet_data("a1/a1.urdf"),
+            active_joints=tuple(f"{leg}_{part}_joint" for leg in A1_LEGS for part in ("hip", "upper", "lower")),
+            ee_link="FR_toe",
+            base_position_m=A1_BASE_POSITION_M,
+            builtin=True,
+        ),
     }
 
 
-BUILTIN_NAMES = ("wx200", "kuka_iiwa", "panda", "xarm6")
+BUILTIN_NAMES = ("wx200", "kuka_iiwa", "panda", "xarm6", "panda_hand", "a1")
 
 
 def builtin_spec(name: str) -> RobotSpec:
@@ -78,15 +102,11 @@ def resolve_spec(
     if not looks_like_path:
         spec = builtin_spec(robot)
         if joints or ee_link:
-            spec = RobotSpec(
-                name=spec.name,
-                urdf_path=spec.urdf_path,
+            spec = replace(
+                spec,
                 active_joints=tuple(joints) if joints else spec.active_joints,
                 ee_link=ee_link or spec.ee_link,
                 ee_offset_m=tuple(ee_offset_m) if ee_offset_m else spec.ee_offset_m,
-                fixed_joint_values=spec.fixed_joint_values,
-                bounds_m=spec.bounds_m,
-                builtin=True,
             )
         return spec
     path = Path(robot).expanduser()
@@ -110,16 +130,7 @@ def spec_from_record(d: dict) -> RobotSpec:
     spec = RobotSpec.from_dict(d)
     if spec.builtin and spec.name in BUILTIN_NAMES:
         here = builtin_spec(spec.name)
-        return RobotSpec(
-            name=spec.name,
-            urdf_path=here.urdf_path,
-            active_joints=spec.active_joints,
-            ee_link=spec.ee_link,
-            ee_offset_m=spec.ee_offset_m,
-            fixed_joint_values=spec.fixed_joint_values,
-            bounds_m=spec.bounds_m,
-            builtin=True,
-        )
+        return replace(spec, urdf_path=here.urdf_path, builtin=True)
     return spec
 
 

@@ -45,9 +45,14 @@ class RobotSpec:
     """Scene bounds (min corner, max corner) in world metres; None derives them from reach."""
     builtin: bool = False
     """True for robots shipped with selfmodel or pybullet_data (stored by name, not path)."""
+    base_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """World position of the base link's URDF frame, metres; the base is fixed there (e.g. a
+    legged robot held in the air so that no foot reaches the floor)."""
 
     def to_dict(self) -> dict:
-        return {
+        """JSON-ready; ``base_position_m`` is written only off the origin, so the records of
+        robots at the origin stay as they were before the field existed (and still compare equal)."""
+        d = {
             "name": self.name,
             "urdf_path": self.urdf_path,
             "active_joints": list(self.active_joints),
@@ -57,6 +62,9 @@ class RobotSpec:
             "bounds_m": None if self.bounds_m is None else [list(b) for b in self.bounds_m],
             "builtin": self.builtin,
         }
+        if any(float(x) != 0.0 for x in self.base_position_m):
+            d["base_position_m"] = [float(x) for x in self.base_position_m]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotSpec":
@@ -71,6 +79,7 @@ class RobotSpec:
                 fixed_joint_values=tuple((str(n), float(v)) for n, v in d.get("fixed_joint_values", ())),
                 bounds_m=None if b is None else (tuple(map(float, b[0])), tuple(map(float, b[1]))),
                 builtin=bool(d.get("builtin", False)),
+                base_position_m=tuple(float(x) for x in d.get("base_position_m", (0, 0, 0))),
             )
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise SelfModelError(f"malformed robot record: {e}") from None
@@ -137,6 +146,14 @@ def validate_urdf(path: str | os.PathLike, search: Sequence[Path] = ()) -> ET.El
         raise SelfModelError(f"malformed URDF {path}: the root element is <{root.tag}>, not <robot>")
     if not root.findall("link"):
         raise SelfModelError(f"malformed URDF {path}: it has no <link>")
+    for joint in root.iter("joint"):
+        jtype = joint.get("type")
+        if jtype in ("revolute", "prismatic") and joint.find("limit") is None:
+            unit = "rad" if jtype == "revolute" else "m"
+            raise SelfModelError(
+                f"joint {joint.get('name')!r} of {path} is {jtype} but has no <limit> (PyBullet cannot load it): "
+                f"give its lower and upper limits ({unit})" + (" or make it continuous" if jtype == "revolute" else "")
+            )
     for mesh in root.iter("mesh"):
         fn = mesh.get("filename")
         if not fn:
@@ -186,7 +203,13 @@ class Robot:
         self.spec = spec
         self._pb = pb
         search = [Path(pybullet_data.getDataPath())]
-        validate_urdf(spec.urdf_path, search)
+        root = validate_urdf(spec.urdf_path, search)
+        self._urdf_joint_types = {j.get("name"): j.get("type") for j in root.iter("joint") if j.get("name")}
+        base = np.asarray(spec.base_position_m, dtype=np.float64)
+        if base.shape != (3,) or not np.all(np.isfinite(base)):
+            raise SelfModelError(
+                f"the base position of {spec.name} must be 3 finite numbers (metres); got {spec.base_position_m}"
+            )
         with quiet_stdout():
             self._cid = pb.connect(pb.DIRECT)
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._cid)
@@ -194,7 +217,7 @@ class Robot:
             with quiet_stdout():
                 self._body = pb.loadURDF(
                     str(spec.urdf_path),
-                    basePosition=(0, 0, 0),
+                    basePosition=tuple(float(x) for x in base),
                     useFixedBase=True,
                     flags=pb.URDF_USE_SELF_COLLISION,
                     physicsClientId=self._cid,
@@ -236,13 +259,20 @@ class Robot:
             raise SelfModelError("a robot needs at least one active joint")
         lo, hi = [], []
         for jn in self.spec.active_joints:
-            if joint_type[jn] not in (pb.JOINT_REVOLUTE, pb.JOINT_PRISMATIC):
-                raise SelfModelError(f"joint {jn!r} is fixed in the URDF and cannot be active")
+            self._check_learnable(jn, joint_type[jn])
             l, u = limits[jn]
             if not (np.isfinite(l) and np.isfinite(u)) or u <= l:
-                l, u = -np.pi, np.pi  # continuous joint: one turn
+                if joint_type[jn] == pb.JOINT_PRISMATIC:
+                    raise SelfModelError(
+                        f"prismatic joint {jn!r} of {self.spec.urdf_path} has no usable limits (need lower < upper, "
+                        "metres): the poses are drawn within them"
+                    )
+                l, u = -np.pi, np.pi  # continuous joint (or a revolute one without limits): one turn
             lo.append(l)
             hi.append(u)
+        self.joint_types: tuple[str, ...] = tuple(
+            "prismatic" if joint_type[jn] == pb.JOINT_PRISMATIC else "revolute" for jn in self.spec.active_joints
+        )
         self.q_lower_rad = np.array(lo, dtype=np.float64)
         self.q_upper_rad = np.array(hi, dtype=np.float64)
         self._active_idx = [name_to_joint[j] for j in self.spec.active_joints]
@@ -267,6 +297,30 @@ class Robot:
         self._T_com_baselink = np.linalg.inv(_pose_to_T(dyn[3], dyn[4]))
         for j, v in self._held:
             pb.resetJointState(b, j, v, physicsClientId=c)
+
+    def _check_learnable(self, name: str, pb_type: int) -> None:
+        """An active joint must be revolute, continuous (taken as one turn, -pi..pi) or prismatic:
+        one number per joint that a self-model learns. Others fail here, named, with the reason."""
+        pb = self._pb
+        if pb_type in (pb.JOINT_REVOLUTE, pb.JOINT_PRISMATIC):
+            return
+        declared = self._urdf_joint_types.get(name)
+        why = {
+            "planar": "a planar joint slides in a plane, 2 directions at once, not one joint value",
+            "floating": (
+                "a floating joint moves in all 6 degrees of freedom, not one joint value (PyBullet loads it as fixed)"
+            ),
+            "spherical": "a spherical (ball) joint turns about 3 axes at once, not one joint value",
+            "fixed": "a fixed joint does not move",
+        }
+        if declared not in why:
+            names = {pb.JOINT_PLANAR: "planar", pb.JOINT_SPHERICAL: "spherical", pb.JOINT_FIXED: "fixed"}
+            declared = names.get(pb_type)
+        reason = why.get(declared, f"PyBullet joint type {pb_type} is not one joint value")
+        raise SelfModelError(
+            f"joint {name!r} of {self.spec.urdf_path} cannot be active: {reason}; selfmodel learns revolute, "
+            "continuous (taken as one turn, -pi..pi) and prismatic joints"
+        )
 
     def _init_visuals(self) -> None:
         pb = self._pb
@@ -377,8 +431,9 @@ class Robot:
             bad = (q < self.q_lower_rad - 1e-9) | (q > self.q_upper_rad + 1e-9)
             if bad.any():
                 j = int(np.argwhere(bad)[0, 1])
+                unit = "m" if self.joint_types[j] == "prismatic" else "rad"
                 raise SelfModelError(
-                    f"joint {self.joint_names[j]} = {q[np.argwhere(bad)[0, 0], j]:.4f} rad is outside its limits "
+                    f"joint {self.joint_names[j]} = {q[np.argwhere(bad)[0, 0], j]:.4f} {unit} is outside its limits "
                     f"[{self.q_lower_rad[j]:.4f}, {self.q_upper_rad[j]:.4f}]"
                 )
         return q
@@ -544,9 +599,10 @@ class Robot:
             "urdf": str(self.spec.urdf_path),
             "dof": self.dof,
             "joints": [
-                {"name": n, "lower_rad": float(l), "upper_rad": float(u)}
-                for n, l, u in zip(self.joint_names, self.q_lower_rad, self.q_upper_rad)
+                {"name": n, "type": t, "lower_rad": float(l), "upper_rad": float(u)}
+                for n, t, l, u in zip(self.joint_names, self.joint_types, self.q_lower_rad, self.q_upper_rad)
             ],
+            "base_position_m": list(self.spec.base_position_m),
             "ee_link": self.spec.ee_link,
             "ee_offset_m": list(self.spec.ee_offset_m),
         }

@@ -335,8 +335,8 @@ TASK_KINDS = ("touch-any", "touch-ee", "avoid")
 
 def task_files(out: str | Path, kind: str, n: int, seed: int) -> tuple[Path, Path]:
     """Where :func:`run_task` writes a result: ``OUT/KIND-nN-sS.json`` and ``.md``."""
-    stem = f"{kind}-n{n}-s{seed}"
-    return Path(out) / f"{stem}.json", Path(out) / f"{stem}.md"
+    key = {"kind": kind, "n": n, "seed": seed}
+    return Path(out) / RunFolder.TASK_RESULT.format(**key), Path(out) / RunFolder.TASK_RESULT_MD.format(**key)
 
 
 def run_task(subject: Subject, kind: str, out: str | Path, n: int = 100, seed: int = 0,

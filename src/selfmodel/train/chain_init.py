@@ -1,52 +1,70 @@
-"""A first estimate of the robot's kinematic chain from joint angles and observed clouds.
+"""A first estimate of the robot's kinematic tree from joint angles and observed clouds.
 
-The fast model (:mod:`selfmodel.model.fast`) poses its rigid parts with a learned serial
-chain of revolute joints. Learned from a random start, the joint axes fall into wrong local
-minima; started from this estimate they converge to the true axes. The estimate reads only
-what a real robot has: the commanded joint angles and the fused clouds (no URDF, no link
-poses). It assumes a serial chain of revolute joints in the order of the joint vector, with
-the home configuration q = 0 as the reference frame.
+The fast model (:mod:`selfmodel.model.fast`) poses its rigid parts with a learned tree of
+revolute and prismatic joints. Learned from a random start, the joint axes fall into wrong
+local minima; started from this estimate they converge to the true axes. The estimate reads
+only what a real robot has: the commanded joint values and the fused clouds (no URDF, no
+link poses). The home configuration q = 0 is the reference frame of every part. Nothing
+about the order of the joint vector is assumed: which joint carries which (the tree), and
+whether a joint turns or slides, are found from the data.
 
-1. **Axis directions, by regression of cloud centroids.** A rotation about a fixed axis ``a``
+A *frame* is a map, per pose, from world points to home coordinates that undoes the motion of
+a set of joints (the path from the base to a part). The base's frame is the identity. Undoing
+joint ``j`` in the frame of its parent makes the part right after ``j`` static across poses:
+its points pile up in the same voxels. Points that a frame already explains (their voxel is
+occupied in at least ``static_fraction`` of the poses in that frame) are set aside.
+
+1. **Structure, by greedy growth.** Every (joint, frame) pair not yet used is screened on a
+   small subset of the unexplained points: how much more concentrated (sum of squared voxel
+   counts) the points get when the joint is undone in that frame, as a rotation about its best
+   line or as a slide along its best direction. The best pair is accepted (lazily: its score
+   is re-measured on the current points first), the joint estimated in full (below), its frame
+   added, and its part's points explained. A joint whose best pair gains nothing moved nothing
+   the cameras saw: it is reported *unobserved* (placed where it gains most, with an empty
+   part). A joint accepted before its true parent (a small parent link) is then re-parented:
+   with its line fixed, every frame that is not its descendant is tried, and the structure is
+   estimated once more with the parents known.
+2. **Axis directions, by regression of cloud centroids.** A rotation about a fixed axis ``a``
    by ``q`` moves any point as ``m_par + cos(q) m_perp + sin(q) (a x m_perp)``. Averaged over
    the other (independent, random) joints, the centroid of the clouds regressed on
    ``(1, sin q_j, cos q_j)`` gives coefficients ``A_sin, A_cos`` with
-   ``A_cos x A_sin = a |m_perp|^2``: the axis direction, in closed form. The regressors are
-   multiplied by the (1, sin, cos) of the next joints, so that the swing of the later links
-   (which averages to nothing for a roll joint) is kept: every product term gives a cross
-   product parallel to ``a``, and they are summed. Joint ``j`` is estimated in the frame where
-   joints ``1 .. j-1`` are undone, from the centroid of the points that no earlier part
-   explains (the base and the earlier links would only add noise).
-2. **Axis lines, by alignment.** Undoing joint ``j`` about the right line makes the link right
-   after it static across poses: its points pile up in the same voxels. Points that an
-   earlier frame already explains (their voxel is occupied in at least ``static_fraction``
-   of the poses in that frame) are set aside. Candidate directions (the regression's, the
-   earlier joints' and the three world axes: serial arms mostly have joints parallel or
-   perpendicular at home) are each refined, on a subsample of the points, by a
-   coarse-to-fine search of the line's position across the axis and of its tilt, for the
-   most concentrated voxel histogram; the best candidate is then refined on all the points
-   that the undo makes more concentrated (not on points an earlier frame explains better).
-3. **Parts.** The points explained in each frame give each part a centre and a radius, where
+   ``A_cos x A_sin = a |m_perp|^2``: the axis direction, in closed form. With the tree known,
+   the regressors are multiplied by the (1, sin, cos) of the joint's first descendants, so
+   that the swing of the later links (which averages to nothing for a roll joint) is kept. A
+   slide moves the centroid along its direction: the regression on ``(1, q)``.
+3. **Axis lines, by alignment.** Candidate directions (the regression's, the joints found so
+   far and the three world axes: arms mostly have joints parallel or perpendicular at home)
+   are each refined, on a subsample of the points, by a coarse-to-fine search of the line's
+   position across the axis and of its tilt, for the most concentrated voxel histogram; the
+   best candidate is then refined on all the points that the undo makes more concentrated.
+4. **Parts.** The points explained in each frame give each part a centre and a radius, where
    the part's shape network starts (a ball). A part that no point explains (a link that its
    joint turns about its own axis of symmetry, such as a flange: that joint is invisible)
    starts as an empty ball.
 
-Gradient descent then refines everything (axes, points, shapes) together.
+Gradient descent then refines the axes, points and shapes together (the tree and the joint
+types stay as found).
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import SelfModelError
 
+_log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class ChainInitConfig:
-    """How the kinematic chain is estimated before training."""
+    """How the kinematic tree is estimated before training."""
 
+    structure: str = "discover"
+    """'discover': find each joint's parent and type (revolute or prismatic) from the data;
+    'chain': assume a serial chain of revolute joints in the order of the joint vector."""
     centroid_poses: int = 20000
     """Poses (at most) whose cloud centroids are regressed for the axis directions."""
     centroid_points_per_pose: int = 256
@@ -62,8 +80,12 @@ class ChainInitConfig:
     static_min_poses: int = 6
     """... and in at least this many poses (with few poses, a moving link passes through a voxel
     in a few of them)."""
+    static_relative: float = 0.2
+    """... and in at least this fraction of the poses that the frame's most often occupied voxels
+    are (a part after a short slide or turn sweeps voxels that are occupied often, but less often
+    than its parent's)."""
     interactions: int = 2
-    """Later joints whose (sin, cos) multiply joint j's in the centroid regression (0: joint j alone)."""
+    """Descendant joints whose (sin, cos) multiply joint j's in the centroid regression (0: joint j alone)."""
     search: tuple[tuple[float, int], ...] = ((0.2, 11), (0.04, 9), (0.01, 5))
     """Coarse-to-fine search of an axis line's position: (half-width in metres, samples per side)."""
     tilt_search: tuple[tuple[float, int], ...] = ((0.45, 9), (0.1, 7), (0.025, 5))
@@ -72,26 +94,44 @@ class ChainInitConfig:
     """Rounds of direction-then-position refinement of the chosen candidate."""
     screen_points: int = 30000
     """Points (a random subset of the unexplained ones) on which the candidate directions are compared."""
+    discovery_points: int = 4000
+    """Points (a random subset of the unexplained ones) on which every (joint, frame) pair is screened."""
+    min_gain: float = 0.02
+    """A joint whose best undo raises the concentration of the unexplained points by less than this
+    fraction moved nothing the cameras saw (reported unobserved)."""
+    reparent_margin: float = 0.05
+    """A joint moves to another parent frame when its part's points get this fraction more
+    concentrated there."""
 
 
 @dataclass(frozen=True)
 class ChainEstimate:
-    """The estimated chain in the world frame at q = 0 (metres, unit axes)."""
+    """The estimated tree in the world frame at q = 0 (metres, unit axes), in the joint vector's order."""
 
     axes: np.ndarray
-    """(dof, 3) joint axis directions."""
+    """(dof, 3) joint axis directions (a revolute joint's rotation axis; a prismatic joint's slide)."""
     points_m: np.ndarray
-    """(dof, 3) one point on each joint axis."""
+    """(dof, 3) one point on each revolute joint's axis (a prismatic joint: its part's centre)."""
     part_centres_m: np.ndarray
-    """(dof + 1, 3) centre of each rigid part (part 0: the static base) at q = 0."""
+    """(dof + 1, 3) centre of each rigid part (part 0: the static base; part j + 1: moved by joint j) at q = 0."""
     part_radii_m: np.ndarray
     """(dof + 1,) RMS radius of each part's explained points."""
     axis_strength_m: np.ndarray
-    """(dof,) amplitude of the centroid circle of each joint (small: a weakly observed joint)."""
+    """(dof,) amplitude of the centroid's motion with each joint (small: a weakly observed joint)."""
+    parents: np.ndarray
+    """(dof,) the joint whose part carries each joint; -1: the base."""
+    prismatic: np.ndarray
+    """(dof,) True for a sliding joint, False for a turning one."""
+    observed: np.ndarray
+    """(dof,) False for a joint whose motion no camera saw (its place and axis are not known)."""
 
     def to_dict(self) -> dict:
-        return {k: np.asarray(getattr(self, k)).round(6).tolist() for k in
-                ("axes", "points_m", "part_centres_m", "part_radii_m", "axis_strength_m")}
+        d = {k: np.asarray(getattr(self, k)).round(6).tolist() for k in
+             ("axes", "points_m", "part_centres_m", "part_radii_m", "axis_strength_m")}
+        d["parents"] = [int(x) for x in self.parents]
+        d["prismatic"] = [bool(x) for x in self.prismatic]
+        d["observed"] = [bool(x) for x in self.observed]
+        return d
 
 
 def rotation_about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -102,19 +142,18 @@ def rotation_about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + (1.0 - c) * (K @ K)
 
 
-def _undo(X: np.ndarray, axis: np.ndarray, point: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Points X (n, ..., 3) of n poses with the rotation by q (n,) about the line undone."""
-    R = rotation_about(axis, -q)
-    flat = X.reshape(len(X), -1, 3)
-    out = point + np.einsum("nij,nmj->nmi", R, flat - point)
-    return out.reshape(X.shape)
-
-
 def _rotate(P: np.ndarray, axis: np.ndarray, point: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Points P (M, 3), each rotated by its own angle (M,) about the line (Rodrigues)."""
     v = P - point
     c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
     return point + v * c + np.cross(axis, v) * s + axis * (v @ axis)[:, None] * (1.0 - c)
+
+
+def _undo_points(P: np.ndarray, prismatic: bool, axis: np.ndarray, point: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Points P (M, 3) with each one's joint motion by q (M,) undone."""
+    if prismatic:
+        return P - q[:, None] * axis
+    return _rotate(P, axis, point, -q)
 
 
 def _frame(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -153,16 +192,38 @@ class _Voxels:
 
 
 class _LineSearch:
-    """Coarse-to-fine search of a joint's axis line maximizing the concentration of points P
-    (M, 3) after each is rotated by its angle (M,) about the line."""
+    """Coarse-to-fine search of a joint's axis (a line to turn about, or a direction to slide
+    along) maximizing the concentration of points P (M, 3) with each one's motion by q (M,)
+    undone."""
 
-    def __init__(self, vox: _Voxels, P: np.ndarray, angle: np.ndarray, cfg: ChainInitConfig):
-        self.vox, self.P, self.angle, self.cfg = vox, P, angle, cfg
+    def __init__(self, vox: _Voxels, P: np.ndarray, q: np.ndarray, cfg: ChainInitConfig, prismatic: bool = False):
+        self.vox, self.P, self.q, self.cfg, self.prismatic = vox, P, q, cfg, prismatic
+        # the angles are fixed during a search: their cosines and sines once
+        self.c, self.s = np.cos(-q)[:, None], np.sin(-q)[:, None]
+        self._key: bytes | None = None
+
+    def undo(self, a: np.ndarray, p: np.ndarray) -> np.ndarray:
+        if self.prismatic:
+            return self.P - self.q[:, None] * a
+        # R (P - p) + p = [R P] + (1 - c) (p - a (a.p)) - s (a x p): the bracket depends on the
+        # direction only, so a search over positions across one direction reuses it
+        key = a.tobytes()
+        if self._key != key:
+            P = self.P
+            x, y, z = P[:, 0:1], P[:, 1:2], P[:, 2:3]
+            cross = np.concatenate([a[1] * z - a[2] * y, a[2] * x - a[0] * z, a[0] * y - a[1] * x], 1)
+            self._RP = P * self.c + cross * self.s + a * ((P @ a)[:, None] * (1.0 - self.c))
+            self._key = key
+        u = p - a * float(a @ p)
+        w = np.cross(a, p)
+        return self._RP + (1.0 - self.c) * u - self.s * w
 
     def score(self, a: np.ndarray, p: np.ndarray) -> float:
-        return self.vox.concentration(_rotate(self.P, a, p, self.angle))
+        return self.vox.concentration(self.undo(a, p))
 
     def position(self, a, p, stages):
+        if self.prismatic:  # a slide has no line to place
+            return p, self.score(a, p)
         u, v = _frame(a)
         for half, n in stages:
             offs = np.linspace(-half, half, n)
@@ -197,24 +258,341 @@ class _LineSearch:
         return a, p, sc
 
 
-def _regression_axis(C: np.ndarray, Q: np.ndarray, j: int, interactions: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """Axis direction of joint ``j`` from centroids C (n, 3) at joints Q (n, dof): (axis, centroid
-    circle's centre, amplitude)."""
+def _regression_axis(C: np.ndarray, Q: np.ndarray, j: int, inter: list[int], prismatic: bool = False
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Axis direction of joint ``j`` from centroids C (n, 3) at joints Q (n, dof), with the
+    (1, sin, cos) of joints ``inter`` multiplied in: (axis, a point, amplitude in metres)."""
     q = Q[:, j]
     g = [np.ones_like(q)]
-    for k in range(j + 1, min(j + 1 + interactions, Q.shape[1])):
+    for k in inter:
         g = [a * b for a in g for b in (np.ones_like(q), np.sin(Q[:, k]), np.cos(Q[:, k]))]
     G = len(g)
-    F = np.stack([b * h for b in (np.ones_like(q), np.sin(q), np.cos(q)) for h in g], 1)
+    basis = (np.ones_like(q), q) if prismatic else (np.ones_like(q), np.sin(q), np.cos(q))
+    F = np.stack([b * h for b in basis for h in g], 1)
     if len(C) < 4 * F.shape[1]:
         raise SelfModelError(f"too few poses ({len(C)}) to estimate the kinematic chain: at least {4 * F.shape[1]} are needed")
     A, *_ = np.linalg.lstsq(F, C, rcond=None)
+    if prismatic:
+        a = A[G] if np.linalg.norm(A[G]) > 1e-12 else np.array([0.0, 0.0, 1.0])
+        amp = float(np.linalg.norm(A[G]) * (q.max() - q.min()) / 2)
+        return a / np.linalg.norm(a), A[0], amp
     a = sum(np.cross(A[2 * G + k], A[G + k]) for k in range(G))
     amp = float(np.sqrt(sum(np.square(A[2 * G + k]).sum() for k in range(G))))
     if np.linalg.norm(a) < 1e-12:
-        raise SelfModelError(f"joint {j} moves nothing the cameras see: its axis cannot be estimated")
+        return np.array([0.0, 0.0, 1.0]), A[0], 0.0
     a = a / np.linalg.norm(a)
     return a, A[0] - a * float(a @ A[0]), amp
+
+
+def _compose(R: np.ndarray, t: np.ndarray, prismatic: bool, a: np.ndarray, p: np.ndarray, q: np.ndarray):
+    """A frame map x -> R x + t (per pose) followed by the undo of a joint's motion by q (n,)."""
+    if prismatic:
+        return R, t - q[:, None] * a
+    Rr = rotation_about(a, -q)
+    return np.einsum("nij,njk->nik", Rr, R), p + np.einsum("nij,nj->ni", Rr, t - p)
+
+
+def _apply(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Points X (n, M, 3) of n poses through the frame maps (n, 3, 3), (n, 3)."""
+    return np.einsum("nij,nmj->nmi", R, X) + t[:, None, :]
+
+
+class _Estimator:
+    """The growing tree: frames, explained points, and each joint's estimate."""
+
+    def __init__(self, Y, Qc, X, Qs, cfg: ChainInitConfig, seed: int):
+        self.Y, self.Qc, self.X, self.Qs, self.cfg = Y, Qc, X, Qs, cfg
+        self.dof = Qc.shape[1]
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 29]))
+        self.vox = _Voxels(cfg.voxel_m)
+        m, n = len(X), len(Y)
+        self.pose_s = np.broadcast_to(np.arange(m)[:, None], X.shape[:2])
+        self.pid = self.pose_s.reshape(-1)
+        self.Xflat = X.reshape(-1, 3)
+        eye = lambda k: np.broadcast_to(np.eye(3), (k, 3, 3)).copy()  # noqa: E731
+        self.frames = {-1: (eye(m), np.zeros((m, 3)), eye(n), np.zeros((n, 3)))}
+        self.mask = np.ones(X.shape[:2], bool)      # search points no frame explains
+        self.mask_c = np.ones(Y.shape[:2], bool)    # the same for the centroid clouds (by voxel lookup)
+        self.parents = np.full(self.dof, -1)
+        self.prismatic = np.zeros(self.dof, bool)
+        self.observed = np.ones(self.dof, bool)
+        self.axes = np.zeros((self.dof, 3))
+        self.points = np.zeros((self.dof, 3))
+        self.strength = np.zeros(self.dof)
+        self.centres = np.zeros((self.dof + 1, 3))
+        self.radii = np.zeros(self.dof + 1)
+        self.found: list[int] = []
+        self.known = False
+        self.explained: dict[int, np.ndarray] = {}
+
+    # ----- frames and points -------------------------------------------------------------
+    def frame_points(self, f: int, idx: np.ndarray) -> np.ndarray:
+        """Search points (flat indices ``idx``) in frame f's home coordinates."""
+        Rs, ts, _, _ = self.frames[f]
+        pid = self.pid[idx]
+        return np.einsum("mij,mj->mi", Rs[pid], self.Xflat[idx]) + ts[pid]
+
+    def centroids(self, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per centroid pose, the centroid of its unexplained points in frame f, and which poses show enough."""
+        count = self.mask_c.sum(1)
+        seen = count >= 8
+        Cw = (self.Y * self.mask_c[..., None]).sum(1)[seen] / count[seen, None]
+        _, _, Rc, tc = self.frames[f]
+        return np.einsum("nij,nj->ni", Rc[seen], Cw) + tc[seen], seen
+
+    def explain(self, f: int, ok: np.ndarray) -> int:
+        """Set aside the points (among ``ok``) whose voxel is static in frame f; the part of
+        frame f gets their centre and radius. Returns how many points were explained."""
+        cfg, vox = self.cfg, self.vox
+        Rs, ts, Rc, tc = self.frames[f]
+        Xf = _apply(Rs, ts, self.X)
+        occ = vox.occupancy(Xf[ok], self.pose_s[ok])
+        level = float(np.percentile(occ, 95)) if len(occ) else 0.0
+        keys = vox.static_keys(Xf[ok], self.pose_s[ok],
+                               max(cfg.static_fraction * len(self.X), cfg.static_min_poses, cfg.static_relative * level))
+        st = ok & np.isin(vox.keys(Xf), keys)
+        pts = Xf[st]
+        k = f + 1
+        if len(pts) < 10:
+            par = self.parents[f] + 1 if f >= 0 else 0
+            self.centres[k] = self.centres[par] if f >= 0 else self.X.reshape(-1, 3).mean(0)
+            self.radii[k] = 0.0
+        else:
+            self.centres[k] = pts.mean(0)
+            self.radii[k] = float(np.sqrt(np.square(pts - self.centres[k]).sum(1).mean()))
+        self.mask[st] = False
+        self.explained[f] = np.flatnonzero(st.reshape(-1))
+        for s in range(0, len(self.Y), 2048):
+            Yf = _apply(Rc[s : s + 2048], tc[s : s + 2048], self.Y[s : s + 2048])
+            self.mask_c[s : s + 2048][np.isin(vox.keys(Yf), keys)] = False
+        return int(st.sum())
+
+    def unexplained(self, n: int) -> np.ndarray:
+        idx = np.flatnonzero(self.mask.reshape(-1))
+        if len(idx) > n:
+            idx = np.sort(self.rng.choice(idx, n, replace=False))
+        return idx
+
+    # ----- candidates ----------------------------------------------------------------------
+    def directions(self, a_reg: np.ndarray, prismatic: bool) -> list[np.ndarray]:
+        out = [a_reg / np.linalg.norm(a_reg)]
+        for c in [*(self.axes[k] for k in self.found if self.prismatic[k] == prismatic), *np.eye(3)]:
+            c = c / np.linalg.norm(c)
+            if all(abs(float(c @ o)) < 0.995 for o in out):
+                out.append(c)
+        return out
+
+    def inter(self, j: int) -> list[int]:
+        """Joint j's first descendants (the tree known), for the centroid regression."""
+        if self.cfg.interactions <= 0 or not self.known:
+            return []
+        out, level = [], [j]
+        while level and len(out) < self.cfg.interactions:
+            level = [k for k in range(self.dof) if self.parents[k] in level]
+            out += sorted(level)
+        return out[: self.cfg.interactions]
+
+    def screen(self, j: int, f: int, idx: np.ndarray, base: float, scale: float, kinds=(False, True)
+               ) -> tuple[float, bool, np.ndarray, np.ndarray]:
+        """Quick score of undoing joint j in frame f: (gain, prismatic, axis, point); the gain is
+        the concentration won over frame f's, as a fraction of ``scale`` (the same points'
+        concentration in the world frame, so that gains in different frames compare)."""
+        P = self.frame_points(f, idx)
+        q = self.Qs[self.pid[idx], j]
+        C, seen = self.centroids(f)
+        best = (-np.inf, False, np.eye(3)[2], P.mean(0))
+        centre = P.mean(0)
+        for pri in kinds:
+            if len(C) < 20:
+                a_reg, p_reg = np.eye(3)[2], centre
+            else:
+                a_reg, p_reg, _ = _regression_axis(C, self.Qc[seen], j, [], pri)
+            search = _LineSearch(self.vox, P, q, self.cfg, pri)
+            for i, c in enumerate(self.directions(a_reg, pri)):
+                p0 = p_reg if i == 0 else centre - c * float(centre @ c)
+                p, sc = search.position(c, p0, self.cfg.search[:2])
+                if not pri:
+                    c, sc = search.direction(c, p, self.cfg.tilt_search[:1])
+                gain = (sc - base) / scale
+                if gain > best[0]:
+                    best = (gain, pri, c, p)
+        return best
+
+    # ----- one joint in full ---------------------------------------------------------------
+    def accept(self, j: int, f: int, prismatic: bool, hint: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+        """Estimate joint j in frame f in full, add its frame, explain its part."""
+        cfg, vox = self.cfg, self.vox
+        C, seen = self.centroids(f)
+        if seen.sum() < 20:
+            raise SelfModelError(f"joint {j}: too few poses show the links after it")
+        a_reg, p_reg, amp = _regression_axis(C, self.Qc[seen], j, self.inter(j), prismatic)
+        idx = np.flatnonzero(self.mask.reshape(-1))
+        if len(idx) < 50:
+            raise SelfModelError(f"joint {j}: too few cloud points move with it to place its axis")
+        P_all, pid = self.frame_points(f, idx), self.pid[idx]
+        q_all = self.Qs[pid, j]
+        sub = self.rng.choice(len(idx), min(cfg.screen_points, len(idx)), replace=False)
+        screen = _LineSearch(vox, P_all[sub], q_all[sub], cfg, prismatic)
+        centre = P_all[sub].mean(0)
+        starts = [(c, p_reg if i == 0 else centre - c * float(centre @ c)) for i, c in enumerate(self.directions(a_reg, prismatic))]
+        if hint is not None:  # the screen compared the candidates already: its best and the regression's
+            starts = [hint, starts[0]]
+        best = None
+        for c, p0 in starts:
+            cand = screen.refine(c, p0, 1)
+            if best is None or cand[2] > best[2]:
+                best = cand
+        a, p = best[0], best[1]
+        # refine on the points the undo makes more concentrated (not the ones an earlier frame explains better)
+        gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > vox.occupancy(P_all, pid)
+        if gain.sum() >= 200:
+            a, p, _ = _LineSearch(vox, P_all[gain], q_all[gain], cfg, prismatic).refine(a, p, cfg.refine_rounds, first=False)
+            gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > vox.occupancy(P_all, pid)
+        if prismatic and gain.any():
+            p = P_all[gain].mean(0)
+        self.parents[j], self.prismatic[j] = f, prismatic
+        self.axes[j], self.points[j], self.strength[j] = a, p, amp
+        Rs, ts, Rc, tc = self.frames[f]
+        self.frames[j] = (*_compose(Rs, ts, prismatic, a, p, self.Qs[:, j]), *_compose(Rc, tc, prismatic, a, p, self.Qc[:, j]))
+        self.found.append(j)
+        moved = np.zeros(self.X.shape[:2], bool)
+        moved.reshape(-1)[idx[gain]] = True
+        n = self.explain(j, moved)
+        if prismatic:
+            self._slide_direction(j, f)
+        return n
+
+    def _slide_direction(self, j: int, f: int) -> None:
+        """A slide is short against the voxels, so the alignment places its direction only
+        roughly: in the parent's frame the centroid of the part's own points moves by q a, and
+        a regression of the per-pose centroids on q gives ``a`` finely."""
+        own = self.explained.get(j, np.zeros(0, np.int64))
+        if len(own) < 50:
+            return
+        pid = self.pid[own]
+        P = self.frame_points(f, own)
+        poses, inv, cnt = np.unique(pid, return_inverse=True, return_counts=True)
+        keep = cnt >= 5
+        if keep.sum() < 10:
+            return
+        C = np.zeros((len(poses), 3))
+        np.add.at(C, inv, P)
+        C = C[keep] / cnt[keep, None]
+        q = self.Qs[poses[keep], j]
+        F = np.stack([np.ones_like(q), q], 1)
+        A, *_ = np.linalg.lstsq(F, C, rcond=None)
+        a = A[1]
+        if not np.isfinite(a).all() or np.linalg.norm(a) < 0.5:  # not a clean slide of the whole part
+            return
+        a = a / np.linalg.norm(a)
+        self.axes[j] = a  # with its sign: the centroid moves by +q a
+        Rs, ts, Rc, tc = self.frames[f]
+        p = self.points[j]
+        self.frames[j] = (*_compose(Rs, ts, True, self.axes[j], p, self.Qs[:, j]), *_compose(Rc, tc, True, self.axes[j], p, self.Qc[:, j]))
+
+    def unobserved(self, j: int, f: int, prismatic: bool, a: np.ndarray, p: np.ndarray) -> None:
+        """A joint whose motion nobody saw: its frame for later joints, an empty part."""
+        self.parents[j], self.prismatic[j], self.observed[j] = f, prismatic, False
+        self.axes[j], self.points[j], self.strength[j] = a, p, 0.0
+        Rs, ts, Rc, tc = self.frames[f]
+        self.frames[j] = (*_compose(Rs, ts, prismatic, a, p, self.Qs[:, j]), *_compose(Rc, tc, prismatic, a, p, self.Qc[:, j]))
+        self.found.append(j)
+        self.centres[j + 1], self.radii[j + 1] = self.centres[f + 1], 0.0
+
+    # ----- the whole tree ------------------------------------------------------------------
+    def run_known(self, parents: np.ndarray, prismatic: np.ndarray, observed: np.ndarray | None = None,
+                  hints: dict | None = None) -> None:
+        """Every joint in its known parent's frame, parents first."""
+        self.known = True
+        self.parents = np.asarray(parents).copy()
+        self.explain(-1, self.mask.copy())
+        done = {-1}
+        order = []
+        while len(order) < self.dof:
+            ready = [j for j in range(self.dof) if j not in order and self.parents[j] in done]
+            if not ready:
+                raise SelfModelError("the joints' parents do not form a tree")
+            for j in ready:
+                order.append(j)
+                done.add(j)
+        for j in order:
+            if observed is not None and not observed[j]:
+                a, p = hints[j] if hints else (np.eye(3)[2], self.centres[self.parents[j] + 1])
+                self.unobserved(j, int(self.parents[j]), bool(prismatic[j]), a, p)
+            else:
+                self.accept(j, int(self.parents[j]), bool(prismatic[j]), hints.get(j) if hints else None)
+
+    def discover(self) -> None:
+        """Greedy growth of the tree (see the module docstring)."""
+        cfg = self.cfg
+        self.known = False
+        self.explain(-1, self.mask.copy())
+        remaining = set(range(self.dof))
+        scores: dict[tuple[int, int], tuple] = {}
+        while remaining:
+            idx = self.unexplained(cfg.discovery_points)
+            if len(idx) < 50:
+                break
+            base = {f: self.vox.concentration(self.frame_points(f, idx)) for f in self.frames}
+            for f in self.frames:
+                for j in remaining:
+                    if (j, f) not in scores:
+                        scores[(j, f)] = self.screen(j, f, idx, base[f], base[-1])
+            while True:  # lazy greedy: re-measure the best on the current points
+                (j, f), s = max(scores.items(), key=lambda kv: kv[1][0])
+                fresh = self.screen(j, f, idx, base[f], base[-1])
+                scores[(j, f)] = fresh
+                others = [v[0] for k, v in scores.items() if k != (j, f)]
+                if not others or fresh[0] >= max(others) - 1e-12:
+                    break
+            _log.debug("joint %d on frame %d: gain %.4f (next: %s)", j, f, fresh[0],
+                       sorted(((k, round(float(v[0]), 3)) for k, v in scores.items() if k != (j, f)), key=lambda x: -x[1])[:4])
+            if fresh[0] < cfg.min_gain:
+                break
+            self.accept(j, f, fresh[1], (fresh[2], fresh[3]))
+            remaining.discard(j)
+            scores = {k: v for k, v in scores.items() if k[0] != j}
+        for j in sorted(remaining):  # nothing the cameras saw moves with these joints
+            cand = {f: v for (k, f), v in scores.items() if k == j and f in self.frames}
+            f = max(cand, key=lambda f: cand[f][0]) if cand else -1
+            v = cand.get(f, (0.0, False, np.eye(3)[2], self.centres[f + 1]))
+            self.unobserved(j, f, v[1], v[2], v[3])
+
+    def descendants(self, j: int) -> set[int]:
+        out, level = set(), {j}
+        while level:
+            level = {k for k in range(self.dof) if self.parents[k] in level and k not in out}
+            out |= level
+        return out
+
+    def reparent(self) -> bool:
+        """Move each joint to the frame where undoing it (line fixed) makes its own part's
+        points most concentrated; True if any moved. (Only the part's points are scored: undoing
+        a joint also moves the points its parent's frame holds still.)"""
+        changed = False
+        for j in list(self.found):
+            own = self.explained.get(j, np.zeros(0, np.int64))
+            if not self.observed[j] or len(own) < 50:
+                continue
+            if len(own) > self.cfg.discovery_points:
+                own = np.sort(self.rng.choice(own, self.cfg.discovery_points, replace=False))
+            q = self.Qs[self.pid[own], j]
+            score = {}
+            for f in [-1, *self.found]:
+                if f == j or f in self.descendants(j) or (f >= 0 and not self.observed[f]):
+                    continue
+                P = self.frame_points(f, own)
+                score[f] = self.vox.concentration(_undo_points(P, self.prismatic[j], self.axes[j], self.points[j], q))
+            best = max(score, key=score.get)
+            cur = int(self.parents[j])
+            if best != cur and score[best] > score[cur] * (1.0 + self.cfg.reparent_margin):
+                self.parents[j] = best
+                changed = True
+        return changed
+
+    def result(self) -> ChainEstimate:
+        return ChainEstimate(self.axes.copy(), self.points.copy(), self.centres.copy(), self.radii.copy(),
+                             self.strength.copy(), self.parents.copy(), self.prismatic.copy(), self.observed.copy())
 
 
 def estimate_chain(
@@ -225,83 +603,36 @@ def estimate_chain(
     cfg: ChainInitConfig = ChainInitConfig(),
     seed: int = 0,
 ) -> ChainEstimate:
-    """Estimate the chain from small clouds (n, Pc, 3) at joints (n, dof), whose centroids are
-    regressed, and a smaller set of denser clouds (m, P, 3) at joints (m, dof), which are
-    aligned; see the module docstring."""
+    """Estimate the kinematic tree from small clouds (n, Pc, 3) at joints (n, dof), whose
+    centroids are regressed, and a smaller set of denser clouds (m, P, 3) at joints (m, dof),
+    which are aligned; see the module docstring. (The serial chain is the special case
+    ``cfg.structure == 'chain'``, or what discovery finds for an arm.)"""
     Y = np.asarray(centroid_clouds_m, np.float64)
     Qc = np.asarray(centroid_joints_rad, np.float64)
     X = np.asarray(clouds_m, np.float64)
     Qs = np.asarray(cloud_joints_rad, np.float64)
     if Y.ndim != 3 or X.ndim != 3 or Y.shape[-1] != 3 or X.shape[-1] != 3:
         raise SelfModelError(f"clouds must be (poses, points, 3); got {Y.shape} and {X.shape}")
+    if cfg.structure not in ("discover", "chain"):
+        raise SelfModelError(f"unknown structure {cfg.structure!r}: 'discover' or 'chain'")
     dof = Qc.shape[1]
     if len(Y) < 20 or len(X) < 8:
         raise SelfModelError(f"too few poses to estimate the kinematic chain ({len(Y)} centroid clouds, {len(X)} clouds)")
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 29]))
-    vox = _Voxels(cfg.voxel_m)
-    m = len(X)
-    pose_s = np.broadcast_to(np.arange(m)[:, None], X.shape[:2])
-    mask = np.ones(X.shape[:2], bool)      # search points no earlier frame explains
-    mask_c = np.ones(Y.shape[:2], bool)    # the same for the centroid clouds (by voxel lookup)
-    axes, points, strength, centres, radii = [], [], [], [], []
-
-    def part(pts: np.ndarray) -> None:
-        """Centre and radius of a part's explained points (in its home frame); an empty ball
-        (radius 0) when nothing is explained."""
-        if len(pts) < 10:
-            centres.append(centres[-1] if centres else X.reshape(-1, 3).mean(0))
-            radii.append(0.0)
-            return
-        c = pts.mean(0)
-        centres.append(c)
-        radii.append(float(np.sqrt(np.square(pts - c).sum(1).mean())))
-
-    def explain(ok: np.ndarray) -> None:
-        """Set aside the points (among ``ok``) whose voxel is static in the current frame."""
-        keys = vox.static_keys(X[ok], pose_s[ok], max(cfg.static_fraction * m, cfg.static_min_poses))
-        st = ok & np.isin(vox.keys(X), keys)
-        part(X[st])
-        mask[st] = False
-        mask_c[np.isin(vox.keys(Y), keys)] = False
-
-    explain(mask.copy())
-    for j in range(dof):
-        count = mask_c.sum(1)
-        seen = count >= 8
-        if seen.sum() < 20:
-            raise SelfModelError(f"joint {j}: too few poses show the links after it")
-        C = (Y * mask_c[..., None]).sum(1)[seen] / count[seen, None]
-        a_reg, p_reg, amp = _regression_axis(C, Qc[seen], j, cfg.interactions)
-        idx = np.flatnonzero(mask.reshape(-1))
-        if len(idx) < 50:
-            raise SelfModelError(f"joint {j}: too few cloud points move with it to place its axis")
-        P_all, pid = X.reshape(-1, 3)[idx], pose_s.reshape(-1)[idx]
-        ang_all = -Qs[pid, j]
-        sub = rng.choice(len(idx), min(cfg.screen_points, len(idx)), replace=False)
-        screen = _LineSearch(vox, P_all[sub], ang_all[sub], cfg)
-        centre = P_all[sub].mean(0)
-        best = None
-        for i, c in enumerate([a_reg, *axes, *np.eye(3)]):
-            c = c / np.linalg.norm(c)
-            p0 = p_reg if i == 0 else centre - c * float(centre @ c)
-            cand = screen.refine(c, p0, 1)
-            if best is None or cand[2] > best[2]:
-                best = cand
-        a, p = best[0], best[1]
-        # refine on the points the undo makes more concentrated (not the ones an earlier frame explains better)
-        gain = vox.occupancy(_rotate(P_all, a, p, ang_all), pid) > vox.occupancy(P_all, pid)
-        if gain.sum() >= 200:
-            a, p, _ = _LineSearch(vox, P_all[gain], ang_all[gain], cfg).refine(a, p, cfg.refine_rounds, first=False)
-            gain = vox.occupancy(_rotate(P_all, a, p, ang_all), pid) > vox.occupancy(P_all, pid)
-        axes.append(a)
-        points.append(p)
-        strength.append(amp)
-        Y = _undo(Y, a, p, Qc[:, j])
-        X = _undo(X, a, p, Qs[:, j])
-        moved = np.zeros(X.shape[:2], bool)
-        moved.reshape(-1)[idx[gain]] = True
-        explain(moved)
-    return ChainEstimate(np.array(axes), np.array(points), np.array(centres), np.array(radii), np.array(strength))
+    if cfg.structure == "chain":
+        est = _Estimator(Y, Qc, X, Qs, cfg, seed)
+        est.run_known(np.arange(dof) - 1, np.zeros(dof, bool))
+        return est.result()
+    est = _Estimator(Y, Qc, X, Qs, cfg, seed)
+    est.discover()
+    first = est.result()
+    if not est.reparent():
+        return first
+    # a joint moved to another parent: everything after it was estimated in a wrong frame, so the
+    # whole tree is estimated once more with the parents known (started from the first lines)
+    again = _Estimator(Y, Qc, X, Qs, cfg, seed)
+    hints = {j: (first.axes[j], first.points_m[j]) for j in range(dof)}
+    again.run_known(est.parents, first.prismatic, first.observed, hints)
+    return again.result()
 
 
 def estimate_chain_from_dataset(ds, idx: np.ndarray, cfg: ChainInitConfig = ChainInitConfig(), seed: int = 0) -> ChainEstimate:

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ..data import Dataset
+from ..data.format import MANIFEST
 from ..errors import SelfModelError
 from ..normalizer import Normalizer
 from ..run import RunFolder
@@ -44,6 +45,7 @@ from .checkpoint import (
 from .chain_init import ChainInitConfig
 from .distributed import Distributed
 from .calibration import CameraCalibration
+from .registration import RegistrationConfig, start_calibration
 from .evidence import EvidenceConfig, build_evidence, calibrate, normal_quantile, systematic_sigma
 from .samples import KIND_BOUND, SampleConfig, pose_samples
 
@@ -101,6 +103,9 @@ class TrainConfig:
     which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
     camera_lr_scale: float = 0.05
     """fast: learning-rate multiplier of the camera corrections."""
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    """fast, with camera calibration: the cameras registered to each other from the clouds
+    before training, where the learned corrections start (see :mod:`selfmodel.train.registration`)."""
     evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
     """fast: where the body was seen, and the calibrated error bound made from it after
     training (see :mod:`selfmodel.train.evidence`)."""
@@ -116,7 +121,7 @@ PRESETS: dict[str, TrainConfig] = {
 def dataset_fingerprint(ds: Dataset) -> dict:
     import hashlib
 
-    h = hashlib.sha256((ds.path / "dataset.json").read_bytes()).hexdigest()
+    h = hashlib.sha256((ds.path / MANIFEST).read_bytes()).hexdigest()
     return {"manifest_sha256": h, "poses": len(ds), "robot": ds.robot_spec.name, "dof": ds.dof}
 
 
@@ -308,7 +313,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         init_rec = read_run(Path(init_from))
         if init_rec["preset"] != cfg.preset or init_rec["normalizer"] != record["normalizer"]:
             raise SelfModelError(f"cannot start from {init_from}: another preset, or other scene bounds or joint limits than {ds.path}")
-        record["model_config"], record["init_from"] = init_rec["model_config"], str(Path(init_from).resolve())
+        record["model_config"], record["init_from"] = init_rec["model_config"], RunFolder(out).relative_path(init_from)
     replace_old = False
     if out.exists() and RunFolder(out).exists():
         if resume:
@@ -319,6 +324,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             record["status"] = old["status"]
             if "chain_init" in old:
                 record["chain_init"] = old["chain_init"]
+            if "camera_registration" in old:
+                record["camera_registration"] = old["camera_registration"]
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
         else:
@@ -351,6 +358,11 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             lo_b, hi_b = ds.bounds_m
             calib_cams = CameraCalibration(len(cams), norm.points_to_net((np.asarray(lo_b) + np.asarray(hi_b)) / 2)).to(dev)
             groups.append({"params": list(calib_cams.parameters()), "lr_scale": cfg.camera_lr_scale})
+            if cfg.registration.enabled and not (resume and (out / CHECKPOINT).exists()):
+                # a resume loads the corrections from the checkpoint; a fresh start (seeded) begins
+                # where the cameras' clouds agree
+                record["camera_registration"] = start_calibration(
+                    calib_cams, ds, np.asarray(split["train"]), norm, cfg.registration, seed=cfg.seed)
     fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
@@ -397,7 +409,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     else:
         data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)
-    prep_s = time.perf_counter() - t_prep + float(record.get("chain_init", {}).get("seconds", 0.0))
+    prep_s = (time.perf_counter() - t_prep + float(record.get("chain_init", {}).get("seconds", 0.0))
+              + float(record.get("camera_registration", {}).get("seconds", 0.0)))
     if dist.lead:
         if replace_old:
             # the run and everything derived from its old weights (EE heads, evaluations, task

@@ -15,7 +15,6 @@ names (:mod:`selfmodel.viz.figures`).
 from __future__ import annotations
 
 import html
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .._io import atomic_write_bytes
+from ..damage.recover import read_adapt
 from ..data import Dataset
 from ..errors import SelfModelError
 from ..query.learned import LearnedSelfModel
@@ -253,7 +253,7 @@ def _damage_renders(run: Path, out: Path, size=(320, 240), resolution: int = 96,
     for k, ad in enumerate(adapted):
         body = None
         try:
-            rec = json.loads(RunFolder(ad).adapt.read_text())
+            rec = read_adapt(ad)
             ds = Dataset(rec.get("eval_data") or rec["data"])
             if ds.manifest.get("source", "sim") != "sim":
                 missing.append(f"damage render of {ad.name}: {ds.path} is a recording (no true body to draw)")

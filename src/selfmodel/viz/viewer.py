@@ -19,17 +19,18 @@ A viser server, on 127.0.0.1 unless another host is asked for explicitly
 * the **damage diagnosis** beside the run folder, when there is one.
 
 Everything the viewer does with the self-model goes through the
-:class:`~selfmodel.query.SelfModel` interface.
+:class:`~selfmodel.query.SelfModel` interface. The jobs live in their own modules: where it
+listens (:mod:`~selfmodel.viz.viewer_server`), the meshing thread
+(:mod:`~selfmodel.viz.viewer_mesher`), what it draws (:mod:`~selfmodel.viz.viewer_scene`) and
+the tasks' panel (:mod:`~selfmodel.viz.viewer_tasks`); this module holds the viewer itself.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
-import socket
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,60 +39,11 @@ import numpy as np
 from ..errors import SelfModelError
 from ..query.base import SelfModel
 from ..query.open import open_run
-from ..tasks import Box, EEPredictor, paper_obstacle
-from .viewer_scene import TrueBody, bound_colors, colorbar_image
-from .viewer_tasks import TASKS, TaskOutcome, damage_summary, load_ee_predictor, resample_path, run_task
-
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
-BELIEF_RGB = (237, 140, 51)
-CLOUD_RGB = (40, 40, 40)
-TARGET_RGB = (26, 191, 64)
-OBSTACLE_RGB = (217, 38, 38)
-TASK_LABELS = {"touch_any": "touch with any part", "touch_ee": "touch with the end effector",
-               "avoid": "plan around the obstacle"}
-
-
-def check_port_free(host: str, port: int) -> None:
-    """Raise a one-line error if ``host:port`` cannot be bound (port 0: any free port)."""
-    if port == 0:
-        return
-    if not (0 < port < 65536):
-        raise SelfModelError(f"port must be between 1 and 65535; got {port}")
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    s = socket.socket(family, socket.SOCK_STREAM)
-    try:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds (ignores TIME_WAIT)
-        s.bind((host, port))
-    except OSError as e:
-        if e.errno in (98, 48, 10048):  # EADDRINUSE on Linux, macOS, Windows
-            raise SelfModelError(f"port {port} on {host} is in use; pick another with --port") from None
-        raise SelfModelError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
-    finally:
-        s.close()
-
-
-def check_host(host: str, allow_remote: bool) -> str:
-    if host in LOOPBACK:
-        return host
-    if not allow_remote:
-        raise SelfModelError(f"the viewer serves on 127.0.0.1 only unless asked: to listen on {host}, "
-                             "pass allow_remote=True (the CLI does so for an explicit --host)")
-    return host
-
-
-@dataclass
-class MeshTiming:
-    resolution: int
-    seconds: float
-    triangles: int
-
-
-def _import_viser():
-    try:
-        import viser
-    except ImportError:
-        raise SelfModelError("the viewer needs viser: pip install 'selfmodel[view]'") from None
-    return viser
+from ..tasks import Box, EEPredictor
+from .viewer_mesher import MeshScheduler, MeshTiming
+from .viewer_scene import BELIEF_RGB, ObservedCloud, TrueBody, bound_colors, bound_legend, colorbar_image, draw_belief
+from .viewer_server import LOOPBACK, check_host, check_port_free, import_viser
+from .viewer_tasks import TaskPanel, damage_summary, default_obstacle, load_ee_predictor
 
 
 # ----------------------------------------------------------------------------------------
@@ -149,17 +101,12 @@ class SelfModelViewer:
         self.bound_range_m: tuple[float, float] | None = None
         """(min, max) of the bound over those vertices, metres."""
         self.true_body: TrueBody | None = None
-        self.trajectory: np.ndarray | None = None
-        self.last_task: dict | None = None
-        self._cloud_pose: int | None = None
-        self._cond = threading.Condition()
+        self.cloud: ObservedCloud | None = None
+        self.tasks = TaskPanel(self)
+        """The "Tasks" folder (target, obstacle, the tasks' buttons, playback)."""
+        self._mesher = MeshScheduler(self._update_mesh, lambda e: self._set_status(f"**error**: {e}"),
+                                     self.preview_resolution, self.resolution)
         self._draw_lock = threading.Lock()
-        self._pending: np.ndarray | None = None
-        self._refine: np.ndarray | None = None
-        self._stop = False
-        self._busy = False
-        self._worker: threading.Thread | None = None
-        self._play_thread: threading.Thread | None = None
         self._suspend_sliders = False
         self.handles: dict[str, Any] = {}
         self.gui: dict[str, Any] = {}
@@ -176,9 +123,14 @@ class SelfModelViewer:
         h = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{h}:{self.port}/"
 
+    @property
+    def stopped(self) -> bool:
+        """Whether :meth:`stop` was called."""
+        return self._mesher.stopped
+
     def start(self) -> "SelfModelViewer":
         """Start the server and draw the first belief (returns once it is drawn)."""
-        viser = _import_viser()
+        viser = import_viser()
         check_port_free(self.host, self.requested_port)
         with contextlib.redirect_stdout(io.StringIO()) if not self.verbose else contextlib.nullcontext():
             server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=self.verbose)
@@ -193,20 +145,14 @@ class SelfModelViewer:
         except BaseException:
             self.stop()
             raise
-        if self.preview_resolution < self.resolution:
-            self._refine = self.q.copy()  # the worker refines the first mesh
-        self._worker = threading.Thread(target=self._work, name="selfmodel-viewer-mesher", daemon=True)
-        self._worker.start()
+        # the mesher refines the first mesh
+        self._mesher.start(refine=self.q.copy() if self.preview_resolution < self.resolution else None)
         return self
 
     def stop(self) -> None:
         """Stop the server and its threads; the port is free when this returns."""
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
-        for t in (self._worker, self._play_thread):
-            if t is not None and t is not threading.current_thread():
-                t.join(timeout=30)
+        self._mesher.stop()
+        self.tasks.join()
         if self.server is not None:
             with contextlib.redirect_stdout(io.StringIO()):
                 self.server.stop()
@@ -220,14 +166,7 @@ class SelfModelViewer:
 
     def wait_idle(self, timeout: float = 60.0) -> bool:
         """Block until every requested mesh is drawn (True) or ``timeout`` passes (False)."""
-        t_end = time.monotonic() + timeout
-        with self._cond:
-            while self._pending is not None or self._busy or self._refine is not None:
-                left = t_end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cond.wait(min(left, 0.1))
-        return True
+        return self._mesher.wait_idle(timeout)
 
     # ----- scene --------------------------------------------------------------------------
     def _build_scene(self) -> None:
@@ -245,6 +184,8 @@ class SelfModelViewer:
         self.handles["belief"] = None
         if self.robot is not None:  # its link meshes, once; the sliders move their frames
             self.true_body = TrueBody(s, self.robot, self.q, visible=False)
+        if self.dataset is not None:
+            self.cloud = ObservedCloud(s, self.dataset, self.cloud_points)
 
     def _build_gui(self) -> None:
         s = self.server
@@ -277,7 +218,7 @@ class SelfModelViewer:
             gui["show_true"].on_update(lambda _e: self._redraw_extras())
             gui["show_cloud"].on_update(lambda _e: self._redraw_extras())
             gui["cloud_note"] = s.gui.add_markdown("")
-        self._build_task_gui()
+        self.tasks.build()
         dmg = damage_summary(self.run_dir)
         with s.gui.add_folder("Damage diagnosis", expand_by_default=bool(dmg)):
             gui["damage"] = s.gui.add_markdown(dmg or self._damage_note())
@@ -289,57 +230,11 @@ class SelfModelViewer:
     def default_obstacle(self) -> Box:
         """The paper's obstacle for the robot (scaled to its bounds), or one over the middle of
         the scene bounds without a robot."""
-        if self.robot is not None:
-            return paper_obstacle(self.robot)
-        lo, hi = (np.asarray(b, float) for b in self.model.bounds_m)
-        edge = 0.2 * (hi[2] - lo[2]) / 0.84
-        c = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.4 * (hi[2] - lo[2]) / 0.84 + edge / 2)
-        return Box(tuple(float(x) for x in c), (edge, edge, edge))
-
-    def _build_task_gui(self) -> None:
-        s, gui = self.server, self.gui
-        lo, hi = (np.asarray(b, float) for b in self.model.bounds_m)
-        tgt0 = lo + (hi - lo) * np.array([0.75, 0.5, 0.3])
-        box = self.default_obstacle()
-        no_ee = self.ee_predictor is None
-        with s.gui.add_folder("Tasks"):
-            gui["target"] = s.gui.add_vector3("target (m)", tuple(float(x) for x in tgt0), step=0.01)
-            gui["radius"] = s.gui.add_number("radius (m)", 0.02, min=0.005, max=0.2, step=0.005)
-            gui["show_obstacle"] = s.gui.add_checkbox("obstacle", False)
-            gui["obstacle"] = s.gui.add_vector3("obstacle centre (m)", tuple(float(x) for x in box.center_m), step=0.01)
-            gui["obstacle_size"] = s.gui.add_number("obstacle size (m)", float(box.size_m[0]), min=0.02, max=1.0,
-                                                    step=0.01)
-            gui["margin"] = s.gui.add_number("collision margin (m)", 0.02, min=0.0, max=0.2, step=0.005)
-            gui["margin_bound"] = s.gui.add_checkbox("margin: the error bound", False, disabled=not self.model.has_bound,
-                                                     hint=None if self.model.has_bound else "this model has no error bound")
-            for t in TASKS:
-                gui[t] = s.gui.add_button(TASK_LABELS[t], disabled=t != "touch_any" and no_ee)
-            gui["play"] = s.gui.add_button("play the trajectory", disabled=True)
-            note = self.ee_note or ("touching with the end effector and planning need the run's EE head "
-                                    "(`selfmodel ee-head --run RUN`)" if no_ee else "")
-            gui["task_note"] = s.gui.add_markdown(f"_{note}_" if note else "")
-        for k in ("target", "radius", "show_obstacle", "obstacle", "obstacle_size"):
-            gui[k].on_update(lambda _e: self._draw_task_objects())
-        for t in TASKS:
-            gui[t].on_click(lambda _e, t=t: self.run_task(t))
-        gui["play"].on_click(lambda _e: self.play())
-        self._draw_task_objects()
+        return default_obstacle(self.model, self.robot)
 
     def obstacle(self) -> Box:
         """The obstacle box the panel describes (a cube)."""
-        size = float(self.gui["obstacle_size"].value)
-        return Box(tuple(float(x) for x in self.gui["obstacle"].value), (size, size, size))
-
-    def _draw_task_objects(self) -> None:
-        s, gui = self.server, self.gui
-        c = np.asarray(gui["target"].value, float)
-        r = float(gui["radius"].value)
-        box = self.obstacle()
-        with s.atomic():
-            self.handles["target"] = s.scene.add_icosphere("/target", radius=r, color=TARGET_RGB, position=tuple(c))
-            self.handles["obstacle"] = s.scene.add_box("/obstacle", color=OBSTACLE_RGB, dimensions=box.size_m,
-                                                       position=box.center_m, opacity=0.6,
-                                                       visible=bool(gui["show_obstacle"].value))
+        return self.tasks.obstacle()
 
     # ----- joints and meshes --------------------------------------------------------------
     def slider_joints(self) -> np.ndarray:
@@ -354,52 +249,13 @@ class SelfModelViewer:
                 h.value = float(v)
         finally:
             self._suspend_sliders = False
-        self._request(q)
+        self._mesher.request(q)
         if wait:
             self.wait_idle()
 
     def _on_slider(self) -> None:
         if not self._suspend_sliders:
-            self._request(self.slider_joints())
-
-    def _request(self, q: np.ndarray) -> None:
-        with self._cond:
-            self._pending = np.array(q, dtype=np.float64)
-            self._cond.notify_all()
-
-    def _work(self) -> None:
-        """Mesh the latest requested joints at the preview resolution, then, unless another
-        request comes within 0.3 s, at the full resolution."""
-        while True:
-            with self._cond:
-                while self._pending is None and self._refine is None and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                if self._pending is None:
-                    self._cond.wait_for(lambda: self._pending is not None or self._stop, timeout=0.3)
-                    if self._stop:
-                        return
-                if self._pending is not None:
-                    q, res = self._pending, self.preview_resolution
-                    self._pending = None
-                else:
-                    q, res = self._refine, self.resolution
-                self._refine = None
-                self._busy = True
-            refine = None
-            try:
-                self._update_mesh(q, res)
-                if res < self.resolution:
-                    refine = q
-            except Exception as e:  # keep serving; say what went wrong
-                self._set_status(f"**error**: {e}")
-            finally:
-                with self._cond:
-                    self._busy = False
-                    if self._pending is None:
-                        self._refine = refine
-                    self._cond.notify_all()
+            self._mesher.request(self.slider_joints())
 
     def _update_mesh(self, q: np.ndarray, resolution: int) -> None:
         """Mesh the belief at ``q``, colour it by its bound, and draw it with the true body and
@@ -431,31 +287,14 @@ class SelfModelViewer:
 
     def _draw_belief(self) -> None:
         """(Re)draw :attr:`belief_mesh`: vertex colours by the bound when shown, else plain."""
-        import trimesh
-
-        mesh, gui, s = self.belief_mesh, self.gui, self.server
-        if mesh is None:
+        gui = self.gui
+        if self.belief_mesh is None:
             return
-        visible = bool(gui["show_belief"].value)
-        v = np.asarray(mesh.vertices, np.float32)
-        f = np.asarray(mesh.faces, np.uint32)
         colored = self.belief_colors is not None and bool(gui["show_bound"].value)
-        if colored:
-            rgba = np.c_[self.belief_colors, np.full(len(v), 255, np.uint8)]
-            self.handles["belief"] = s.scene.add_mesh_trimesh(
-                "/belief", trimesh.Trimesh(v, f, vertex_colors=rgba, process=False), visible=visible)
-        else:
-            self.handles["belief"] = s.scene.add_mesh_simple("/belief", v, f, color=BELIEF_RGB, visible=visible)
+        self.handles["belief"] = draw_belief(self.server, self.belief_mesh, self.belief_colors if colored else None,
+                                             visible=bool(gui["show_belief"].value))
         if self.bound_range_m is not None:
-            lo, hi = self.bound_range_m
-            if self.belief_colors is None:
-                text = f"**error bound**: {1e3 * lo:.1f} mm at every vertex of the belief"
-            elif colored:
-                text = (f"**error bound** at the belief's vertices: {1e3 * lo:.1f} mm (dark violet) to "
-                        f"{1e3 * hi:.1f} mm (yellow)")
-            else:
-                text = f"_error bound ({1e3 * lo:.1f} to {1e3 * hi:.1f} mm) not shown_"
-            gui["bound_legend"].content = text
+            gui["bound_legend"].content = bound_legend(self.bound_range_m, self.belief_colors is not None, colored)
         gui["bound_bar"].visible = colored
 
     def _redraw_belief(self) -> None:
@@ -484,73 +323,39 @@ class SelfModelViewer:
             if show and not np.array_equal(self.true_body.q_rad, self.q):
                 self.true_body.move(self.q)
             self.true_body.visible = show
-        if self.dataset is not None and gui["show_cloud"].value:
-            qs = self.dataset.joints_rad
-            k = int(np.argmin(np.linalg.norm(qs - self.q, axis=1)))
-            if k != self._cloud_pose or self.handles.get("cloud") is None:
-                pts = self.dataset[k].points_m
-                if len(pts) > self.cloud_points:
-                    pts = pts[np.random.default_rng(k).choice(len(pts), self.cloud_points, replace=False)]
-                self.handles["cloud"] = s.scene.add_point_cloud("/cloud", np.asarray(pts, np.float32), CLOUD_RGB,
-                                                                point_size=0.004)
-                self._cloud_pose = k
-            self.handles["cloud"].visible = True
-            gui["cloud_note"].content = (f"observed cloud of dataset pose {k} "
-                                         f"(|dq| = {np.linalg.norm(qs[k] - self.q):.2f} rad from the sliders)")
+        if self.cloud is not None and gui["show_cloud"].value:
+            gui["cloud_note"].content = self.cloud.show(self.q)
         else:
-            if self.handles.get("cloud") is not None:
-                self.handles["cloud"].visible = False
+            if self.cloud is not None:
+                self.cloud.hide()
             gui["cloud_note"].content = ""
+        if self.cloud is not None:
+            self.handles["cloud"] = self.cloud.handle
 
     # ----- tasks --------------------------------------------------------------------------
+    @property
+    def trajectory(self) -> np.ndarray | None:
+        """(K, dof) the last task answer's joints, which :meth:`play` plays (None: none)."""
+        return self.tasks.trajectory
+
+    @trajectory.setter
+    def trajectory(self, path) -> None:
+        self.tasks.trajectory = None if path is None else np.asarray(path, dtype=np.float64)
+
+    @property
+    def last_task(self) -> dict | None:
+        """The summary of the last :meth:`run_task`."""
+        return self.tasks.last_task
+
     def run_task(self, task: str) -> dict:
         """Run one of :data:`~selfmodel.viz.viewer_tasks.TASKS` on the panel's target (and
         obstacle) from the current joints and play its trajectory. Returns a summary dict (also
         :attr:`last_task`); a task that fails says why in the panel and in ``error``."""
-        gui = self.gui
-        gui["task_note"].content = f"running {TASK_LABELS.get(task, task)}..."
-        try:
-            if task == "avoid" and not gui["show_obstacle"].value:
-                gui["show_obstacle"].value = True
-            margin = "bound" if gui["margin_bound"].value else float(gui["margin"].value)
-            out: TaskOutcome = run_task(task, self.model, np.asarray(gui["target"].value, float), float(gui["radius"].value),
-                                        self.q.copy(), ee=self.ee_predictor, obstacle=self.obstacle(), margin_m=margin)
-        except SelfModelError as e:
-            gui["task_note"].content = f"**{TASK_LABELS.get(task, task)} failed**: {e}"
-            self.last_task = {"task": task, "error": str(e)}
-            return self.last_task
-        path = resample_path(out.path_rad) if out.path_rad is not None else None
-        self.trajectory = path
-        gui["play"].disabled = path is None
-        msg = f"{TASK_LABELS[task]}: {out.status} in {out.seconds:.2f} s"
-        if np.isfinite(out.predicted_distance_m):
-            msg += f", predicted distance {1e3 * out.predicted_distance_m:.1f} mm"
-        if path is None:
-            msg += " (no trajectory to play)"
-        gui["task_note"].content = msg
-        self.last_task = {**out.to_dict(), "steps": 0 if path is None else len(path)}
-        self.play()
-        return self.last_task
+        return self.tasks.run(task)
 
     def play(self, seconds_per_step: float = 0.05, wait: bool = False) -> None:
         """Play :attr:`trajectory` through the sliders (the belief follows at preview resolution)."""
-        if self.trajectory is None:
-            return
-        traj = self.trajectory
-
-        def run():
-            for q in traj:
-                if self._stop:
-                    return
-                self.set_joints(q)
-                time.sleep(seconds_per_step)
-
-        if self._play_thread is None or not self._play_thread.is_alive():
-            self._play_thread = threading.Thread(target=run, name="selfmodel-viewer-play", daemon=True)
-            self._play_thread.start()
-        if wait:
-            self._play_thread.join()
-            self.wait_idle()
+        self.tasks.play(seconds_per_step, wait)
 
 
 def serve_run(run_dir: Path, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,

@@ -1,7 +1,9 @@
 """What the web viewer asks of the later stages: the planning tasks of :mod:`selfmodel.tasks`
 on the viewer's target and obstacle, and the damage stage's diagnosis beside the run.
 
-:func:`run_task` calls :func:`~selfmodel.tasks.touch_any`, :func:`~selfmodel.tasks.touch_ee`
+:class:`TaskPanel` is the viewer's "Tasks" folder: the target sphere and the obstacle box in
+the scene, one button per task, and the playback of an answer's trajectory through the
+viewer's sliders. :func:`run_task` calls :func:`~selfmodel.tasks.touch_any`, :func:`~selfmodel.tasks.touch_ee`
 or :func:`~selfmodel.tasks.avoid` (with a :class:`~selfmodel.tasks.CollisionChecker` on the
 obstacle box's points) and returns a :class:`TaskOutcome` read from their
 :class:`~selfmodel.tasks.TouchResult` / :class:`~selfmodel.tasks.AvoidResult`.
@@ -10,9 +12,11 @@ obstacle box's points) and returns a :class:`TaskOutcome` read from their
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,12 +26,20 @@ from ..query.learned import LearnedSelfModel
 from ..query.oracle import DifferentiableOracle
 from ..robots.damage import Damage
 from ..run import RunFolder
-from ..tasks import (Box, CollisionChecker, EEPredictor, TouchOptions, avoid, box_surface_points, touch_any,
-                     touch_ee)
+from ..tasks import (Box, CollisionChecker, EEPredictor, TouchOptions, avoid, box_surface_points, paper_obstacle,
+                     touch_any, touch_ee)
 from .figures import field_of, read_json
+
+if TYPE_CHECKING:
+    from .viewer import SelfModelViewer
 
 #: The viewer's tasks: touch with any part, touch with the end effector, plan around the obstacle.
 TASKS = ("touch_any", "touch_ee", "avoid")
+#: The buttons of :data:`TASKS`.
+TASK_LABELS = {"touch_any": "touch with any part", "touch_ee": "touch with the end effector",
+               "avoid": "plan around the obstacle"}
+TARGET_RGB = (26, 191, 64)
+OBSTACLE_RGB = (217, 38, 38)
 #: Obstacle point spacing and interior spacing of the avoid task (as ``selfmodel task avoid``).
 OBSTACLE_SPACING_M, OBSTACLE_INTERIOR_M = 0.02, 0.05
 
@@ -100,6 +112,138 @@ def resample_path(path_rad: np.ndarray, steps: int = 30) -> np.ndarray:
     return np.stack([np.interp(t, seg, path[:, j]) for j in range(path.shape[1])], axis=1)
 
 
+def default_obstacle(model: SelfModel, robot=None) -> Box:
+    """The paper's obstacle for ``robot`` (scaled to its bounds), or, without a robot, one over
+    the middle of the model's scene bounds."""
+    if robot is not None:
+        return paper_obstacle(robot)
+    lo, hi = (np.asarray(b, float) for b in model.bounds_m)
+    edge = 0.2 * (hi[2] - lo[2]) / 0.84
+    c = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.4 * (hi[2] - lo[2]) / 0.84 + edge / 2)
+    return Box(tuple(float(x) for x in c), (edge, edge, edge))
+
+
+class TaskPanel:
+    """The "Tasks" folder of a :class:`~selfmodel.viz.viewer.SelfModelViewer`: its controls go
+    into the viewer's ``gui``, the target and obstacle into its ``handles``; an answer's
+    trajectory plays through the viewer's sliders (:meth:`SelfModelViewer.set_joints`)."""
+
+    def __init__(self, viewer: "SelfModelViewer") -> None:
+        self.viewer = viewer
+        self.trajectory: np.ndarray | None = None
+        """(K, dof) the last answer's joints to play, or None."""
+        self.last_task: dict | None = None
+        """The summary of the last task run (see :meth:`run`)."""
+        self._play_thread: threading.Thread | None = None
+
+    def build(self) -> None:
+        """Add the folder's controls and draw the target and the obstacle."""
+        v = self.viewer
+        s, gui = v.server, v.gui
+        lo, hi = (np.asarray(b, float) for b in v.model.bounds_m)
+        tgt0 = lo + (hi - lo) * np.array([0.75, 0.5, 0.3])
+        box = v.default_obstacle()
+        no_ee = v.ee_predictor is None
+        with s.gui.add_folder("Tasks"):
+            gui["target"] = s.gui.add_vector3("target (m)", tuple(float(x) for x in tgt0), step=0.01)
+            gui["radius"] = s.gui.add_number("radius (m)", 0.02, min=0.005, max=0.2, step=0.005)
+            gui["show_obstacle"] = s.gui.add_checkbox("obstacle", False)
+            gui["obstacle"] = s.gui.add_vector3("obstacle centre (m)", tuple(float(x) for x in box.center_m), step=0.01)
+            gui["obstacle_size"] = s.gui.add_number("obstacle size (m)", float(box.size_m[0]), min=0.02, max=1.0,
+                                                    step=0.01)
+            gui["margin"] = s.gui.add_number("collision margin (m)", 0.02, min=0.0, max=0.2, step=0.005)
+            gui["margin_bound"] = s.gui.add_checkbox("margin: the error bound", False, disabled=not v.model.has_bound,
+                                                     hint=None if v.model.has_bound else "this model has no error bound")
+            for t in TASKS:
+                gui[t] = s.gui.add_button(TASK_LABELS[t], disabled=t != "touch_any" and no_ee)
+            gui["play"] = s.gui.add_button("play the trajectory", disabled=True)
+            note = v.ee_note or ("touching with the end effector and planning need the run's EE head "
+                                 "(`selfmodel ee-head --run RUN`)" if no_ee else "")
+            gui["task_note"] = s.gui.add_markdown(f"_{note}_" if note else "")
+        for k in ("target", "radius", "show_obstacle", "obstacle", "obstacle_size"):
+            gui[k].on_update(lambda _e: self.draw_objects())
+        for t in TASKS:
+            gui[t].on_click(lambda _e, t=t: v.run_task(t))
+        gui["play"].on_click(lambda _e: v.play())
+        self.draw_objects()
+
+    def obstacle(self) -> Box:
+        """The obstacle box the panel describes (a cube)."""
+        gui = self.viewer.gui
+        size = float(gui["obstacle_size"].value)
+        return Box(tuple(float(x) for x in gui["obstacle"].value), (size, size, size))
+
+    def draw_objects(self) -> None:
+        """(Re)draw the target sphere and the obstacle box as the panel describes them."""
+        v = self.viewer
+        s, gui = v.server, v.gui
+        c = np.asarray(gui["target"].value, float)
+        r = float(gui["radius"].value)
+        box = self.obstacle()
+        with s.atomic():
+            v.handles["target"] = s.scene.add_icosphere("/target", radius=r, color=TARGET_RGB, position=tuple(c))
+            v.handles["obstacle"] = s.scene.add_box("/obstacle", color=OBSTACLE_RGB, dimensions=box.size_m,
+                                                    position=box.center_m, opacity=0.6,
+                                                    visible=bool(gui["show_obstacle"].value))
+
+    def run(self, task: str) -> dict:
+        """Run one of :data:`TASKS` on the panel's target (and obstacle) from the viewer's
+        joints and play its trajectory. Returns a summary dict (also :attr:`last_task`); a task
+        that fails says why in the panel and in ``error``."""
+        v = self.viewer
+        gui = v.gui
+        gui["task_note"].content = f"running {TASK_LABELS.get(task, task)}..."
+        try:
+            if task == "avoid" and not gui["show_obstacle"].value:
+                gui["show_obstacle"].value = True
+            margin = "bound" if gui["margin_bound"].value else float(gui["margin"].value)
+            out: TaskOutcome = run_task(task, v.model, np.asarray(gui["target"].value, float), float(gui["radius"].value),
+                                        v.q.copy(), ee=v.ee_predictor, obstacle=self.obstacle(), margin_m=margin)
+        except SelfModelError as e:
+            gui["task_note"].content = f"**{TASK_LABELS.get(task, task)} failed**: {e}"
+            self.last_task = {"task": task, "error": str(e)}
+            return self.last_task
+        path = resample_path(out.path_rad) if out.path_rad is not None else None
+        self.trajectory = path
+        gui["play"].disabled = path is None
+        msg = f"{TASK_LABELS[task]}: {out.status} in {out.seconds:.2f} s"
+        if np.isfinite(out.predicted_distance_m):
+            msg += f", predicted distance {1e3 * out.predicted_distance_m:.1f} mm"
+        if path is None:
+            msg += " (no trajectory to play)"
+        gui["task_note"].content = msg
+        self.last_task = {**out.to_dict(), "steps": 0 if path is None else len(path)}
+        self.play()
+        return self.last_task
+
+    def play(self, seconds_per_step: float = 0.05, wait: bool = False) -> None:
+        """Play :attr:`trajectory` through the viewer's sliders (the belief follows at preview
+        resolution); with ``wait``, return once it is played and meshed."""
+        if self.trajectory is None:
+            return
+        v, traj = self.viewer, self.trajectory
+
+        def run():
+            for q in traj:
+                if v.stopped:
+                    return
+                v.set_joints(q)
+                time.sleep(seconds_per_step)
+
+        if self._play_thread is None or not self._play_thread.is_alive():
+            self._play_thread = threading.Thread(target=run, name="selfmodel-viewer-play", daemon=True)
+            self._play_thread.start()
+        if wait:
+            self._play_thread.join()
+            v.wait_idle()
+
+    def join(self, timeout: float = 30.0) -> None:
+        """Wait for a playback to end (the viewer stops it)."""
+        t = self._play_thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=timeout)
+
+
 def load_ee_predictor(run_dir: Path | None, model: SelfModel) -> EEPredictor | None:
     """The end-effector predictor of the tasks: for the differentiable oracle its exact EE
     point, for a learned model the run's EE head (``selfmodel ee-head``); None when there is
@@ -147,5 +291,6 @@ def damage_summary(run_dir: Path | None) -> str:
     return "\n\n".join(lines)
 
 
-__all__ = ["OBSTACLE_INTERIOR_M", "OBSTACLE_SPACING_M", "TASKS", "TaskOutcome", "damage_summary", "load_ee_predictor",
-           "resample_path", "run_task"]
+__all__ = ["OBSTACLE_INTERIOR_M", "OBSTACLE_RGB", "OBSTACLE_SPACING_M", "TARGET_RGB", "TASKS", "TASK_LABELS",
+           "TaskOutcome", "TaskPanel", "damage_summary", "default_obstacle", "load_ee_predictor", "resample_path",
+           "run_task"]
