@@ -124,12 +124,11 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     rec = read_run(run)
     reg, learned = rec["camera_registration"], rec["camera_calibration"]
     assert len(calls) == 1 and reg["seconds"] > 0 and reg["poses"] == len(ds.split["train"])
-    # three Adam steps (each at most lr x camera_lr_scale = 1e-4 network units, 0.045 mm here)
-    # from the registration: the learned corrections are still it, in the same units
+    # a successful registration holds the cameras: the corrections are it, in the same units
     for r, l in zip(reg["cameras"], learned):
         assert r["pivot_m"] == pytest.approx(l["pivot_m"], abs=1e-6)  # the same pivot (float32 there)
-        assert np.abs(np.subtract(r["translation_m"], l["translation_m"])).max() < 0.25e-3
-        assert np.abs(np.subtract(r["rotation_rad"], l["rotation_rad"])).max() < 5e-4
+        assert np.abs(np.subtract(r["translation_m"], l["translation_m"])).max() < 1e-6
+        assert np.abs(np.subtract(r["rotation_rad"], l["rotation_rad"])).max() < 1e-6
     assert all(e["shift_left_max_mm"] < 0.2 * e["true_shift_max_mm"] for e in calibration_errors(learned, truth)["cameras"])
     # a resume loads the corrections from the checkpoint and does not register again
     train(ds.path, run, replace(cfg, steps=5), resume=True, progress=False)
@@ -144,3 +143,9 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     # registration off: no record of it
     run3 = train(ds.path, tmp_path / "run3", replace(cfg, registration=replace(CFG, enabled=False)), progress=False)
     assert "camera_registration" not in read_run(run3)
+    # asked to refine them with the body, three Adam steps (each at most lr x camera_lr_scale = 1e-4
+    # network units, 0.045 mm here) move them, a little
+    moved = read_run(train(ds.path, tmp_path / "refined", replace(cfg, refine_registered_cameras=True), progress=False))
+    d = max(np.abs(np.subtract(r["translation_m"], l["translation_m"])).max()
+            for r, l in zip(moved["camera_registration"]["cameras"], moved["camera_calibration"]))
+    assert 1e-7 < d < 0.25e-3

@@ -94,12 +94,14 @@ class ChainInitConfig:
     """Rounds of direction-then-position refinement of the chosen candidate."""
     screen_points: int = 30000
     """Points (a random subset of the unexplained ones) on which the candidate directions are compared."""
+    screen_stages: int = 2
+    """Stages of :attr:`search` used when screening a (joint, frame) pair."""
     discovery_points: int = 4000
     """Points (a random subset of the unexplained ones) on which every (joint, frame) pair is screened."""
     min_gain: float = 0.02
     """A joint whose best undo raises the concentration of the unexplained points by less than this
     fraction moved nothing the cameras saw (reported unobserved)."""
-    reparent_margin: float = 0.05
+    reparent_margin: float = 0.25
     """A joint moves to another parent frame when its part's points get this fraction more
     concentrated there."""
 
@@ -410,7 +412,7 @@ class _Estimator:
             search = _LineSearch(self.vox, P, q, self.cfg, pri)
             for i, c in enumerate(self.directions(a_reg, pri)):
                 p0 = p_reg if i == 0 else centre - c * float(centre @ c)
-                p, sc = search.position(c, p0, self.cfg.search[:2])
+                p, sc = search.position(c, p0, self.cfg.search[: self.cfg.screen_stages])
                 if not pri:
                     c, sc = search.direction(c, p, self.cfg.tilt_search[:1])
                 gain = (sc - base) / scale
@@ -578,7 +580,10 @@ class _Estimator:
                 own = np.sort(self.rng.choice(own, self.cfg.discovery_points, replace=False))
             q = self.Qs[self.pid[own], j]
             score = {}
-            for f in [-1, *self.found]:
+            # the frames that existed when j was accepted lost to its parent then: only the later
+            # ones (a true parent accepted after its child) are candidates
+            later = self.found[self.found.index(j) + 1 :]
+            for f in [int(self.parents[j]), *later]:
                 if f == j or f in self.descendants(j) or (f >= 0 and not self.observed[f]):
                     continue
                 P = self.frame_points(f, own)

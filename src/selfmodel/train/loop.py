@@ -103,6 +103,11 @@ class TrainConfig:
     which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
     camera_lr_scale: float = 0.05
     """fast: learning-rate multiplier of the camera corrections."""
+    refine_registered_cameras: bool = False
+    """fast: after a successful camera registration, keep learning the corrections with the body.
+    Off by default: measured on noisy wx200 data, the registration leaves 0.1-0.2 mm of each
+    camera's displacement, and joint learning drifted back to 4-7 mm (a part's shape absorbs an
+    offset on the sides only one camera sees)."""
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     """fast, with camera calibration: the cameras registered to each other from the clouds
     before training, where the learned corrections start (see :mod:`selfmodel.train.registration`)."""
@@ -363,6 +368,11 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 # where the cameras' clouds agree
                 record["camera_registration"] = start_calibration(
                     calib_cams, ds, np.asarray(split["train"]), norm, cfg.registration, seed=cfg.seed)
+            reg = record.get("camera_registration")
+            if reg and "skipped" not in reg and not cfg.refine_registered_cameras:
+                groups[-1]["lr_scale"] = 0.0  # the registration holds; the body does not move the cameras
+                for p_ in calib_cams.parameters():
+                    p_.requires_grad_(False)
     fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
