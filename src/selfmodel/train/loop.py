@@ -80,7 +80,8 @@ class TrainConfig:
     checkpoint_every_s: float = 60.0
     """Seconds between checkpoints: a kill loses at most this much."""
     threads: int = 0
-    """torch CPU threads (0: all cores)."""
+    """torch CPU threads (0: the cores that other processes leave idle, measured at the start;
+    more threads than free cores would make every step wait for the slowest one)."""
     snapshot_every_s: float = 0.0
     """Keep a copy of the weights every this many seconds of training in RUN/snapshots/
     (weights-<seconds>s.safetensors), for learning curves; 0: none."""
@@ -123,6 +124,33 @@ PRESETS: dict[str, TrainConfig] = {
 
 
 # ----------------------------------------------------------------------------------------
+def free_cores(window_s: float = 0.25) -> int:
+    """How many of this process's cores other processes leave idle (at least 1): the idle share
+    of the CPU time over a short window (``/proc/stat``), times the cores we may run on.
+    Without ``/proc/stat`` (not Linux), all of them."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+
+    def sample() -> tuple[int, int]:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return v[3] + (v[4] if len(v) > 4 else 0), sum(v)
+
+    try:
+        i0, t0 = sample()
+        time.sleep(window_s)
+        i1, t1 = sample()
+    except (OSError, ValueError, IndexError):
+        return n
+    cpus = os.cpu_count() or n
+    idle_cores = (i1 - i0) / max(t1 - t0, 1) * cpus
+    return max(1, min(n, int(idle_cores + 0.5)))
+
+
 def dataset_fingerprint(ds: Dataset) -> dict:
     import hashlib
 
@@ -295,8 +323,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
 
     from ..model.registry import build_model, model_config_for
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    threads = cfg.threads or free_cores()
+    torch.set_num_threads(threads)
     norm = ds.normalizer
     split = {k: v.tolist() for k, v in ds.split.items()}
     if not split["train"]:
@@ -507,7 +535,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             t_ev = time.perf_counter()
             record["bound"] = _make_evidence(model, calib_cams, data_tr, ds, split, norm, cfg, out)
             record["bound"]["seconds"] = round(time.perf_counter() - t_ev, 2)
-        record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s, "processes": dist.world}
+        record["status"] = {"step": step, "seconds": spent, "done": True, "prep_seconds": prep_s, "processes": dist.world,
+                            "threads": threads}
         write_run(out, record)
     dist.barrier()
     return out
