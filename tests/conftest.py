@@ -70,3 +70,18 @@ def box_arm_run(box_arm_dataset, tmp_path_factory):
     cfg = preset_config("fast", steps=250, poses_per_step=4, points_per_pose=512, val_every_s=1e9,
                         checkpoint_every_s=1e9, threads=1)
     return train(box_arm_dataset, tmp_path_factory.mktemp("runs") / "box", cfg, progress=False)
+
+
+def fails_cleanly(capsys, argv, match: str) -> str:
+    """Run the CLI on ``argv``: it must fail with ONE ``selfmodel: error:`` line containing
+    ``match`` (no traceback, a non-zero exit). Returns that line."""
+    from selfmodel.cli import main
+
+    rc = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0
+    assert "Traceback" not in err
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("selfmodel: error:")
+    assert match in err, err
+    return err

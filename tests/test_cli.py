@@ -10,17 +10,9 @@ import pytest
 
 from selfmodel.cli import SUBCOMMANDS, _parse, main
 from selfmodel.robots.registry import ASSETS
+from conftest import fails_cleanly as _fails_cleanly
 
 
-def _fails_cleanly(capsys, argv, match):
-    rc = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert rc != 0
-    assert "Traceback" not in err
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("selfmodel: error:")
-    assert match in err, err
-    return err
 
 
 # ----------------------------------------------------------------------------------------

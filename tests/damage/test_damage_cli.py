@@ -7,18 +7,11 @@ import pytest
 
 from damage_fixtures import dmg_data, one_thread, small_rig  # noqa: F401  (fixtures)
 from selfmodel.cli import main
+from conftest import fails_cleanly as _fails_cleanly
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _fails_cleanly(capsys, argv, match):
-    rc = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert rc != 0
-    assert "Traceback" not in err
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("selfmodel: error:")
-    assert match in err, err
 
 
 @pytest.mark.parametrize("cmd", ["diagnose", "adapt", "damage-experiment"])

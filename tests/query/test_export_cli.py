@@ -14,16 +14,9 @@ import trimesh
 from selfmodel.cli import main
 from selfmodel.model.structure import JointStructure, KinematicStructure
 from selfmodel.query.learned import LearnedSelfModel
+from conftest import fails_cleanly as _fails_cleanly
 
 
-def _fails_cleanly(capsys, argv, match):
-    rc = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert rc != 0
-    assert "Traceback" not in err
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("selfmodel: error:")
-    assert match in err, err
 
 
 @pytest.fixture(scope="module")

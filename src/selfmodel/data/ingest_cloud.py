@@ -1,18 +1,5 @@
-"""Ingest of point clouds (``selfmodel ingest --format cloud`` and ``--format official``).
-
-``cloud``
-    ``manifest.json`` (``{"poses": [{"cloud": ..., "joints_rad": [...]}]}``) or
-    ``manifest.csv`` (header ``cloud,<one column per joint>``) names one already-fused cloud
-    per pose, a ``.ply`` or an ``.npz`` with ``points`` and optional ``normals``. Missing
-    normals are estimated by PCA and oriented by :func:`~selfmodel.data.normals.orient_outward`
-    (or towards a given ``viewpoint_m``).
-``official``
-    The paper's official release: ``robot_state.json`` maps pose index ``"i"`` to
-    ``[[position, velocity] per joint ..., [x, y, z] of the end-effector]`` and ``mesh_{i}.ply``
-    holds that pose's geometry (a mesh, sampled evenly on its faces with the face normals, or
-    a cloud, as in ``cloud``). The first ``dof`` positions are the joint angles; further joint
-    states (the gripper) are ignored.
-"""
+"""Ingest of point clouds (``selfmodel ingest --format cloud`` and ``--format official``): the
+formats are described in :mod:`selfmodel.data.ingest`, the public entry."""
 
 from __future__ import annotations
 
