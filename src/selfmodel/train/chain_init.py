@@ -69,7 +69,7 @@ class ChainInitConfig:
     """Poses (at most) whose cloud centroids are regressed for the axis directions."""
     centroid_points_per_pose: int = 256
     """Cloud points per pose (a random subset) of the centroid poses."""
-    search_poses: int = 300
+    search_poses: int = 600
     """Poses used in the alignment search for the axis lines."""
     points_per_pose: int = 2048
     """Cloud points per pose (a random subset) of the search poses."""
