@@ -18,7 +18,7 @@ from ..errors import SelfModelError
 from ..robots import Robot
 from .ingest_source import SourcePose, finite_numbers, optional_vector, pose_joints, poses_list, read_json, source_file
 from .normals import orient_outward
-from .ply import read_ply
+from .ply import load_ply, read_ply
 
 #: The manifests a cloud recording may hold (one of them), in its source folder.
 CLOUD_MANIFEST_JSON, CLOUD_MANIFEST_CSV = "manifest.json", "manifest.csv"
@@ -63,12 +63,7 @@ def read_official_geometry(
     counter-clockwise seen from outside); a cloud gives its vertices (and normals if stored)."""
     import trimesh
 
-    if not path.is_file():
-        raise SelfModelError(f"mesh file not found: {path}")
-    try:
-        geom = trimesh.load(path, file_type="ply", process=False)
-    except Exception as e:  # trimesh raises many kinds on a bad file
-        raise SelfModelError(f"unreadable or truncated PLY file {path}: {e}") from None
+    geom = load_ply(path, "mesh")
     if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0 or geom.area <= 0:
         return read_ply(path)
     if fusion.voxel_m > 0:

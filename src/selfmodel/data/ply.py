@@ -27,17 +27,25 @@ def write_ply(path: str | os.PathLike, points_m: np.ndarray, normals: np.ndarray
     return path
 
 
+def load_ply(path: Path, what: str):
+    """The trimesh geometry of a PLY file; a missing (``what`` names it) or unreadable file is one
+    :class:`SelfModelError`."""
+    import trimesh
+
+    if not path.is_file():
+        raise SelfModelError(f"{what} file not found: {path}")
+    try:
+        return trimesh.load(path, file_type="ply", process=False)
+    except Exception as e:  # trimesh raises many kinds on a bad file
+        raise SelfModelError(f"unreadable or truncated PLY file {path}: {e}") from None
+
+
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """Points (N, 3) and normals (N, 3) or None from a PLY file (vertices of a mesh count as points)."""
     import trimesh
 
     path = Path(path)
-    if not path.is_file():
-        raise SelfModelError(f"cloud file not found: {path}")
-    try:
-        geom = trimesh.load(path, file_type="ply", process=False)
-    except Exception as e:  # trimesh raises many kinds on a bad file
-        raise SelfModelError(f"unreadable or truncated PLY file {path}: {e}") from None
+    geom = load_ply(path, "cloud")
     verts = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
     raw = getattr(geom, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
     normals = None

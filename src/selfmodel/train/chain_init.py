@@ -394,8 +394,7 @@ class _Estimator:
             out += sorted(level)
         return out[: self.cfg.interactions]
 
-    def screen(self, j: int, f: int, idx: np.ndarray, base: float, scale: float, kinds=(False, True)
-               ) -> tuple[float, bool, np.ndarray, np.ndarray]:
+    def screen(self, j: int, f: int, idx: np.ndarray, base: float, scale: float) -> tuple[float, bool, np.ndarray, np.ndarray]:
         """Quick score of undoing joint j in frame f: (gain, prismatic, axis, point); the gain is
         the concentration won over frame f's, as a fraction of ``scale`` (the same points'
         concentration in the world frame, so that gains in different frames compare)."""
@@ -404,7 +403,7 @@ class _Estimator:
         C, seen = self.centroids(f)
         best = (-np.inf, False, np.eye(3)[2], P.mean(0))
         centre = P.mean(0)
-        for pri in kinds:
+        for pri in (False, True):  # a turn, then a slide
             if len(C) < 20:
                 a_reg, p_reg = np.eye(3)[2], centre
             else:
