@@ -110,9 +110,15 @@ def _finished(run: Path, preset: str, minutes: float) -> bool:
         rec = json.loads(f.read_text())
     except (OSError, ValueError):
         return False
-    tc = rec.get("train_config", {})
-    return rec.get("preset") == preset and bool(rec.get("status", {}).get("done")) and tc.get("minutes") == minutes \
-        and tc.get("steps") is None
+    from selfmodel.errors import SelfModelError
+    from selfmodel.train import train_config_from_dict
+
+    try:
+        tc = train_config_from_dict(rec.get("train_config", {}))
+    except SelfModelError:
+        return False
+    return rec.get("preset") == preset and bool(rec.get("status", {}).get("done")) and tc.minutes == minutes \
+        and tc.steps is None
 
 
 def _dataset(name: str, st: Settings, work: Path) -> tuple[Path, float]:

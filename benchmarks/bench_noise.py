@@ -22,24 +22,19 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = {
-    # name: (dataset key, training overrides)
+    # name: (dataset key, training overrides: preset_config's, a dict for a nested setting)
     "clean": ("clean", {}),
     "noisy": ("noisy", {}),
-    "noisy, earlier targets": ("noisy", {"calibrate_cameras": False, "samples": {"free_space": False}}),
+    "noisy, earlier targets": ("noisy", {"fast": {"calibrate_cameras": False, "samples": {"free_space": False}}}),
     "noisy + 30 ms joint lag": ("lag", {}),
 }
 LAG_S = 0.03
 
 
 def _train(data: str, out: str, minutes: float, over: dict) -> None:
-    from dataclasses import replace
-
     from selfmodel.train import preset_config, train
 
-    over = dict(over)
-    samples = over.pop("samples", {})
     cfg = preset_config("fast", minutes=minutes, threads=1, **over)
-    cfg = replace(cfg, samples=replace(cfg.samples, **samples))
     train(data, out, cfg, overwrite=Path(out).exists(), progress=False)
 
 
@@ -49,9 +44,11 @@ def _finished(run: Path, minutes: float) -> bool:
     f = run / "run.json"
     if not f.exists():
         return False
+    from selfmodel.train import train_config_from_dict
+
     rec = json.loads(f.read_text())
-    return bool(rec.get("status", {}).get("done")) and rec.get("train_config", {}).get("minutes") == minutes \
-        and rec.get("train_config", {}).get("steps") is None
+    tc = train_config_from_dict(rec.get("train_config", {}))
+    return bool(rec.get("status", {}).get("done")) and tc.minutes == minutes and tc.steps is None
 
 
 def _datasets(work: Path, poses: int) -> dict[str, Path]:

@@ -127,9 +127,17 @@ def test_train_flags_are_the_train_config_over_the_preset():
     paper = _parse(["train", "--data", "d", "--out", "r", "--preset", "paper"]).config
     assert paper == PRESETS["paper"]
     args = _parse(["train", "--lr", "1e-3", "--data", "d", "--out", "r", "--preset=paper", "--minutes", "2",
-                   "--samples.surface", "64", "--steps", "7"])
-    assert args.config == dataclasses.replace(PRESETS["paper"], lr=1e-3, minutes=2.0, steps=7,
-                                              samples=dataclasses.replace(PRESETS["paper"].samples, surface=64))
+                   "--fast.samples.surface", "64", "--steps", "7", "--fast.chain-init.structure", "chain",
+                   "--fast.max-poses", "50", "--fast.evidence.calibration-rot-deg", "0.3"])
+    fast = PRESETS["paper"].fast
+    assert args.config == dataclasses.replace(PRESETS["paper"], lr=1e-3, minutes=2.0, steps=7, fast=dataclasses.replace(
+        fast, max_poses=50, samples=dataclasses.replace(fast.samples, surface=64),
+        chain_init=dataclasses.replace(fast.chain_init, structure="chain"),
+        evidence=dataclasses.replace(fast.evidence, calibration_rot_deg=0.3)))
+    from selfmodel.errors import SelfModelError
+
+    with pytest.raises(SelfModelError, match="unrecognized options: --samples.surface"):  # the flat flags of before
+        _parse(["train", "--data", "d", "--out", "r", "--samples.surface", "64"])
     assert _parse(["train", "--data", "d", "--out", "r", "--preset", "fast", "--lr", "5e-5"]).config.poses_per_step == 8
 
 
@@ -137,10 +145,11 @@ def test_train_flags_reach_the_run(box_arm_dataset, tmp_path, capsys):
     """A nested TrainConfig flag given to `selfmodel train` is what the run trained with."""
     out = tmp_path / "r"
     assert main(["train", "--data", str(box_arm_dataset), "--out", str(out), "--steps", "2", "--lr", "0.001",
-                 "--samples.surface", "64", "--quiet"]) == 0
+                 "--fast.samples.surface", "64", "--quiet"]) == 0
     assert capsys.readouterr().out.startswith("trained fast for 2 steps")
     rec = json.loads((out / "run.json").read_text())
-    assert rec["train_config"]["lr"] == 0.001 and rec["train_config"]["samples"]["surface"] == 64
+    assert rec["train_config"]["lr"] == 0.001 and rec["train_config"]["fast"]["samples"]["surface"] == 64
+    assert "samples" not in rec["train_config"]  # the nested layout (train_config_from_dict reads both)
     assert rec["train_config"]["poses_per_step"] == 8 and rec["status"]["step"] == 2
 
 
@@ -153,6 +162,9 @@ def test_train_help_shows_the_presets_defaults(capsys):
         squeezed = _squeeze(capsys.readouterr().out)
         lr = PRESETS[preset].lr
         assert _squeeze(f"--lr FLOAT Peak learning rate (Adam; cosine decay to 5% over the budget). (default: {lr})") in squeezed
+        for flag in ("--fast.samples.surface INT", "--fast.chain-init.structure", "--fast.max-poses INT",
+                     "--fast.evidence.calibration-rot-deg", "--fast.registration.enabled", "--fast.truncation-m FLOAT"):
+            assert _squeeze(flag) in squeezed, f"{preset}: no {flag} in `selfmodel train --help`"
 
 
 def test_nested_options_reach_their_configs():

@@ -39,7 +39,7 @@ SUBSTITUTIONS: tuple[tuple[str, str, str], ...] = (
      "4-joint arm on (its chain estimate needs 108 training poses), on a 160 x 120 rig"),
     ('preset_config("fast", minutes=15)',
      'preset_config("fast", steps=40, poses_per_step=4, points_per_pose=512, val_every_s=1e9, '
-     'checkpoint_every_s=1e9, threads=1, chain_init=TINY_CHAIN)',
+     'checkpoint_every_s=1e9, threads=1, fast={"chain_init": TINY_CHAIN})',
      "15 minutes of training -> 40 steps, and a coarser chain search (seconds instead of ~25 s on 120 poses)"),
 )
 

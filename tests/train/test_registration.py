@@ -118,8 +118,9 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     tiny_chain = ChainInitConfig(search_poses=30, points_per_pose=512, screen_points=5000, search=((0.2, 5), (0.02, 3)),
                                  tilt_search=((0.45, 5), (0.05, 3)), refine_rounds=1)
     cfg = preset_config("fast", steps=3, poses_per_step=2, points_per_pose=256, val_every_s=1e9,
-                        checkpoint_every_s=1e9, threads=1, max_poses=10, chain_init=tiny_chain, registration=CFG,
-                        evidence=replace(EvidenceConfig(), enabled=False))
+                        checkpoint_every_s=1e9, threads=1, fast={"max_poses": 10, "chain_init": tiny_chain,
+                        "registration": CFG, "evidence": {"enabled": False}})
+    assert cfg.fast.evidence == replace(EvidenceConfig(), enabled=False)
     run = train(ds.path, tmp_path / "run", cfg, progress=False)
     rec = read_run(run)
     reg, learned = rec["camera_registration"], rec["camera_calibration"]
@@ -135,17 +136,18 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     again = read_run(run)
     assert len(calls) == 1 and again["camera_registration"] == reg and again["status"]["step"] == 5
     # a rig that cannot be registered: training goes on from zero and the record says why
-    run2 = train(ds.path, tmp_path / "run2", replace(cfg, registration=replace(CFG, min_matches=10**9)), progress=False)
+    run2 = train(ds.path, tmp_path / "run2", replace(cfg, fast=replace(cfg.fast, registration=replace(CFG, min_matches=10**9))), progress=False)
     rec2 = read_run(run2)
     assert "too little surface" in rec2["camera_registration"]["skipped"]
     e0 = calibration_errors(rec2["camera_calibration"], truth)["cameras"]
     assert all(r["shift_left_mm"] > 0.8 * r["true_shift_mm"] for r in e0)  # not corrected
     # registration off: no record of it
-    run3 = train(ds.path, tmp_path / "run3", replace(cfg, registration=replace(CFG, enabled=False)), progress=False)
+    run3 = train(ds.path, tmp_path / "run3", replace(cfg, fast=replace(cfg.fast, registration=replace(CFG, enabled=False))), progress=False)
     assert "camera_registration" not in read_run(run3)
     # asked to refine them with the body, three Adam steps (each at most lr x camera_lr_scale = 1e-4
     # network units, 0.045 mm here) move them, a little
-    moved = read_run(train(ds.path, tmp_path / "refined", replace(cfg, refine_registered_cameras=True), progress=False))
+    refine = replace(cfg, fast=replace(cfg.fast, refine_registered_cameras=True))
+    moved = read_run(train(ds.path, tmp_path / "refined", refine, progress=False))
     d = max(np.abs(np.subtract(r["translation_m"], l["translation_m"])).max()
             for r, l in zip(moved["camera_registration"]["cameras"], moved["camera_calibration"]))
     assert 1e-7 < d < 0.25e-3

@@ -12,11 +12,16 @@ end effector), in simulation with the rig and robot of the run's (intact) datase
    Chamfer-L1 to the damaged robot's true shape every ``report_every`` epochs.
 
 Everything is written under the output folder: the datasets, the adapted runs, and
-``experiment.json`` / ``experiment.md``.
+``experiment.json`` / ``experiment.md``. The folders ``experiment.json`` names
+(:data:`EXPERIMENT_PATH_FIELDS`, and each case's recovery's
+:data:`~selfmodel.damage.recover.ADAPT_PATH_FIELDS`) are stored relative to its folder, so the
+tree moved as a whole still reads (:func:`read_experiment`; files written before that hold
+absolute paths, which read as they are).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -32,9 +37,12 @@ from ..query.learned import LearnedSelfModel
 from ..robots.damage import Damage
 from ..run import RunFolder
 from .diagnose import diagnose
-from .recover import AdaptConfig, adapt, poses_for_train_count
+from .recover import ADAPT_PATH_FIELDS, AdaptConfig, adapt, poses_for_train_count
 
 DEFAULT_CASES = ("stuck:elbow:90", "stick:0.15:0.01")
+#: The fields of ``experiment.json`` that name folders: the run and its intact dataset (each
+#: case's ``recovery`` names its folders in :data:`~selfmodel.damage.recover.ADAPT_PATH_FIELDS`).
+EXPERIMENT_PATH_FIELDS = ("run", "intact_data")
 
 
 @dataclass(frozen=True)
@@ -108,7 +116,7 @@ def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = Exp
         raise SelfModelError(f"cannot create {out}: {e.strerror or e}") from None
     model = LearnedSelfModel.load(run, record=record).to(cfg.device)
     seed = int(intact.seed)
-    result = {"run": str(run.resolve()), "intact_data": str(intact.path), "config": asdict(cfg), "cases": []}
+    result = {"run": str(run.resolve()), "intact_data": str(intact.path.resolve()), "config": asdict(cfg), "cases": []}
     for case, dmg in zip(cfg.cases, damages):
         t0 = time.perf_counter()
         slug = case_slug(case)
@@ -129,9 +137,38 @@ def run_experiment(run: str | Path, out: str | Path, cfg: ExperimentConfig = Exp
                                     overwrite=True, progress=progress, log=lambda s: log(f"[{case}] {s}"))
         row["seconds"] = time.perf_counter() - t0
         result["cases"].append(row)
-    atomic_write_json(out / RunFolder.DAMAGE_EXPERIMENT, result)
+    atomic_write_json(out / RunFolder.DAMAGE_EXPERIMENT, _paths(result, RunFolder(out).relative_path))
     atomic_write_bytes(out / RunFolder.DAMAGE_EXPERIMENT_MD, experiment_text(result).encode())
     return result
+
+
+def _paths(result: dict, convert) -> dict:
+    """``result`` with ``convert`` applied to the folders it names (:data:`EXPERIMENT_PATH_FIELDS`
+    and each case's recovery's :data:`~selfmodel.damage.recover.ADAPT_PATH_FIELDS`)."""
+    def apply(d: dict, keys) -> dict:
+        return {**d, **{k: str(convert(d[k])) for k in keys if isinstance(d.get(k), str) and d[k]}}
+
+    out = apply(result, EXPERIMENT_PATH_FIELDS)
+    cases = result.get("cases")
+    if isinstance(cases, list):
+        out["cases"] = [{**c, "recovery": apply(c["recovery"], ADAPT_PATH_FIELDS)}
+                        if isinstance(c, dict) and isinstance(c.get("recovery"), dict) else c for c in cases]
+    return out
+
+
+def read_experiment(path: str | Path) -> dict:
+    """An ``experiment.json`` (the file, or the folder holding it), the folders it names as
+    absolute paths taken from where the file is now (absolute ones, of older files, as they are)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / RunFolder.DAMAGE_EXPERIMENT
+    try:
+        rec = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise SelfModelError(f"cannot read {p}: {e}") from None
+    if not isinstance(rec, dict):
+        raise SelfModelError(f"{p} is malformed: expected a JSON object")
+    return _paths(rec, RunFolder(p.parent).resolve_path)
 
 
 def experiment_text(result: dict) -> str:
@@ -164,4 +201,5 @@ def experiment_text(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_CASES", "ExperimentConfig", "collect_case", "experiment_text", "run_experiment"]
+__all__ = ["DEFAULT_CASES", "EXPERIMENT_PATH_FIELDS", "ExperimentConfig", "collect_case", "experiment_text",
+           "read_experiment", "run_experiment"]

@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,7 @@ from ..query.learned import LearnedSelfModel
 from ..query.meshing import model_mesh
 from ..robots.damage import damage_of_manifest, damaged_robot
 from ..run import RunFolder
-from ..train import SampleConfig, preset_config, train
+from ..train import preset_config, train, train_config_from_dict
 from ..train.checkpoint import read_run
 from .detect import Observations, prediction_errors
 
@@ -269,22 +269,19 @@ def _obs_error(model, ds, idx) -> float:
 
 
 def _train_config_of(rec: dict):
-    """The original run's training settings (batch shape, loss, samples, lr), as far as this
-    version's :class:`selfmodel.train.TrainConfig` knows them."""
+    """The original run's training settings (batch shape, loss, samples, lr, the fast preset's
+    switches), as far as this version's :class:`selfmodel.train.TrainConfig` knows them (either
+    layout of run.json: :func:`selfmodel.train.train_config_from_dict`); the budget, seed,
+    threads, device and validation are this call's, and the chain estimate, camera registration
+    and evidence settings this version's defaults."""
     base = preset_config(rec["preset"])
-    tc = dict(rec.get("train_config") or {})
-    known = {f.name for f in fields(base)} - {"preset", "minutes", "steps", "threads", "device", "seed",
-                                               "val_every_s", "checkpoint_every_s", "samples", "val_poses"}
-    kw = {k: v for k, v in tc.items() if k in known and isinstance(v, (bool, int, float, str))
-          and isinstance(getattr(base, k), (bool, int, float, str))}  # nested settings: this version's defaults
-    s = tc.get("samples")
-    if isinstance(s, dict):
-        sf = {f.name for f in fields(SampleConfig)}
-        kw["samples"] = replace(base.samples, **{k: v for k, v in s.items() if k in sf})
     try:
-        return replace(base, **kw)
-    except (TypeError, ValueError):
+        old = train_config_from_dict(rec.get("train_config") or {})
+    except SelfModelError:
         return base
+    own = ("preset", "minutes", "steps", "threads", "device", "seed", "val_every_s", "checkpoint_every_s", "val_poses")
+    return replace(old, **{k: getattr(base, k) for k in own},
+                   fast=replace(old.fast, **{k: getattr(base.fast, k) for k in ("chain_init", "registration", "evidence")}))
 
 
 def _nanmean(x) -> float:

@@ -18,7 +18,7 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -51,6 +51,45 @@ from .samples import KIND_BOUND, SampleConfig, pose_samples
 
 
 @dataclass(frozen=True)
+class FastTrainConfig:
+    """Settings of the fast preset alone (``TrainConfig.fast``; flags ``--fast.*``)."""
+
+    truncation_m: float = 0.05
+    """Targets farther than this from the surface only ask the prediction to be at least
+    this far, on the right side (a hinge); nearer ones are regressed (L1)."""
+    bf16: bool = True
+    """bfloat16 autocast for the part networks (AMX on recent CPUs)."""
+    samples: SampleConfig = field(default_factory=SampleConfig)
+    """Where training points are drawn."""
+    calibrate_joints: bool = False
+    """Also learn each joint's gain and offset (always on when fine-tuning from another
+    run, where a stuck motor or a shifted encoder shows up as gain 0 or an offset)."""
+    calibration_lr_scale: float = 20.0
+    """Learning-rate multiplier of the joint gains and offsets."""
+    max_poses: int = 3000
+    """Training targets are precomputed (before the budget starts) for at most this many
+    training poses, a seeded subset of the split; 0: all of them."""
+    chain_init: ChainInitConfig = field(default_factory=ChainInitConfig)
+    """With 'chain' kinematics: how the kinematic chain is estimated before training."""
+    calibrate_cameras: bool = True
+    """Learn each camera's extrinsic error jointly with the body (when the dataset knows
+    which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
+    camera_lr_scale: float = 0.05
+    """Learning-rate multiplier of the camera corrections."""
+    refine_registered_cameras: bool = False
+    """After a successful camera registration, keep learning the corrections with the body.
+    Off by default: measured on noisy wx200 data, the registration leaves 0.1-0.2 mm of each
+    camera's displacement, and joint learning drifted back to 4-7 mm (a part's shape absorbs an
+    offset on the sides only one camera sees)."""
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    """With camera calibration: the cameras registered to each other from the clouds
+    before training, where the learned corrections start (see :mod:`selfmodel.train.registration`)."""
+    evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
+    """Where the body was seen, and the calibrated error bound made from it after
+    training (see :mod:`selfmodel.train.evidence`)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """How to train (a preset fills these; flags override them)."""
 
@@ -66,11 +105,6 @@ class TrainConfig:
     """Poses in a batch."""
     points_per_pose: int = 2048
     """Training points per pose in a batch."""
-    truncation_m: float = 0.05
-    """fast: targets farther than this from the surface only ask the prediction to be at least
-    this far, on the right side (a hinge); nearer ones are regressed (L1)."""
-    bf16: bool = True
-    """fast: bfloat16 autocast for the part networks (AMX on recent CPUs)."""
     seed: int = 0
     """Seed of the initialization, the batches and the training samples."""
     val_poses: int = 8
@@ -87,39 +121,13 @@ class TrainConfig:
     (weights-<seconds>s.safetensors), for learning curves; 0: none."""
     device: str = "cpu"
     """'cpu' or 'cuda' (when present)."""
-    samples: SampleConfig = field(default_factory=SampleConfig)
-    """fast: where training points are drawn."""
-    calibrate_joints: bool = False
-    """fast: also learn each joint's gain and offset (always on when fine-tuning from another
-    run, where a stuck motor or a shifted encoder shows up as gain 0 or an offset)."""
-    calibration_lr_scale: float = 20.0
-    """fast: learning-rate multiplier of the joint gains and offsets."""
-    max_poses: int = 3000
-    """fast: training targets are precomputed (before the budget starts) for at most this many
-    training poses, a seeded subset of the split; 0: all of them."""
-    chain_init: ChainInitConfig = field(default_factory=ChainInitConfig)
-    """fast ('chain' kinematics): how the kinematic chain is estimated before training."""
-    calibrate_cameras: bool = True
-    """fast: learn each camera's extrinsic error jointly with the body (when the dataset knows
-    which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
-    camera_lr_scale: float = 0.05
-    """fast: learning-rate multiplier of the camera corrections."""
-    refine_registered_cameras: bool = False
-    """fast: after a successful camera registration, keep learning the corrections with the body.
-    Off by default: measured on noisy wx200 data, the registration leaves 0.1-0.2 mm of each
-    camera's displacement, and joint learning drifted back to 4-7 mm (a part's shape absorbs an
-    offset on the sides only one camera sees)."""
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    """fast, with camera calibration: the cameras registered to each other from the clouds
-    before training, where the learned corrections start (see :mod:`selfmodel.train.registration`)."""
-    evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
-    """fast: where the body was seen, and the calibrated error bound made from it after
-    training (see :mod:`selfmodel.train.evidence`)."""
+    fast: FastTrainConfig = field(default_factory=FastTrainConfig)
+    """Settings of the fast preset alone (the paper preset trains without them)."""
 
 
 PRESETS: dict[str, TrainConfig] = {
     "fast": TrainConfig(),
-    "paper": TrainConfig(preset="paper", lr=5e-5, poses_per_step=32, points_per_pose=4800, bf16=False),
+    "paper": TrainConfig(preset="paper", lr=5e-5, poses_per_step=32, points_per_pose=4800),
 }
 
 
@@ -377,27 +385,27 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
     calib = list(model.chain.calibration_parameters()) if hasattr(getattr(model, "chain", None), "calibration_parameters") else []
-    if calib and init_from is None and not cfg.calibrate_joints:
+    if calib and init_from is None and not cfg.fast.calibrate_joints:
         for p_ in calib:  # trust the joint encoders when learning from scratch
             p_.requires_grad_(False)
     calib_ids = {id(p_) for p_ in calib}
     groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in calib_ids], "lr_scale": 1.0}]
     if calib:
-        groups.append({"params": calib, "lr_scale": cfg.calibration_lr_scale})
+        groups.append({"params": calib, "lr_scale": cfg.fast.calibration_lr_scale})
     calib_cams = None
-    if cfg.preset == "fast" and cfg.calibrate_cameras and ds.has_camera_ids:
+    if cfg.preset == "fast" and cfg.fast.calibrate_cameras and ds.has_camera_ids:
         cams = rig_cameras(ds)
         if len(cams) > 1:
             lo_b, hi_b = ds.bounds_m
             calib_cams = CameraCalibration(len(cams), norm.points_to_net((np.asarray(lo_b) + np.asarray(hi_b)) / 2)).to(dev)
-            groups.append({"params": list(calib_cams.parameters()), "lr_scale": cfg.camera_lr_scale})
-            if cfg.registration.enabled and not (resume and (out / CHECKPOINT).exists()):
+            groups.append({"params": list(calib_cams.parameters()), "lr_scale": cfg.fast.camera_lr_scale})
+            if cfg.fast.registration.enabled and not (resume and (out / CHECKPOINT).exists()):
                 # a resume loads the corrections from the checkpoint; a fresh start (seeded) begins
                 # where the cameras' clouds agree
                 record["camera_registration"] = start_calibration(
-                    calib_cams, ds, np.asarray(split["train"]), norm, cfg.registration, seed=cfg.seed)
+                    calib_cams, ds, np.asarray(split["train"]), norm, cfg.fast.registration, seed=cfg.seed)
             reg = record.get("camera_registration")
-            if reg and "skipped" not in reg and not cfg.refine_registered_cameras:
+            if reg and "skipped" not in reg and not cfg.fast.refine_registered_cameras:
                 groups[-1]["lr_scale"] = 0.0  # the registration holds; the body does not move the cameras
                 for p_ in calib_cams.parameters():
                     p_.requires_grad_(False)
@@ -426,7 +434,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         from .chain_init import estimate_chain_from_dataset
 
         t_chain = time.perf_counter()
-        est = estimate_chain_from_dataset(ds, np.asarray(split["train"]), cfg.chain_init, seed=cfg.seed)
+        est = estimate_chain_from_dataset(ds, np.asarray(split["train"]), cfg.fast.chain_init, seed=cfg.seed)
         model.init_from_chain(est, norm)
         record["chain_init"] = {**est.to_dict(), "seconds": round(time.perf_counter() - t_chain, 2)}
     elif cfg.preset == "fast":
@@ -442,8 +450,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
         fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
-        data_tr = _FastData(ds, fit_idx, norm, cfg.samples, cfg.seed, progress)
-        data_va = _FastData(ds, val_idx, norm, cfg.samples, cfg.seed + 1, False)
+        data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress)
+        data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False)
     else:
         data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)
@@ -531,7 +539,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         v = validate(model, data_va, cfg, norm, dev)
         append_metrics(out, {"step": step, "seconds": round(spent, 1), "loss": loss_ema, **v, "final": True})
         save()
-        if cfg.preset == "fast" and cfg.evidence.enabled:
+        if cfg.preset == "fast" and cfg.fast.evidence.enabled:
             t_ev = time.perf_counter()
             record["bound"] = _make_evidence(model, calib_cams, data_tr, ds, split, norm, cfg, out)
             record["bound"]["seconds"] = round(time.perf_counter() - t_ev, 2)
@@ -544,9 +552,10 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
 
 def _fit_indices(train_idx: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     """The training poses whose targets are precomputed: a seeded subset of at most
-    ``cfg.max_poses`` (fast preset), in pose order."""
-    if cfg.max_poses and len(train_idx) > cfg.max_poses:
-        pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), cfg.max_poses, replace=False)
+    ``cfg.fast.max_poses`` (fast preset), in pose order."""
+    n = cfg.fast.max_poses
+    if n and len(train_idx) > n:
+        pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 29])).choice(len(train_idx), n, replace=False)
         return train_idx[np.sort(pick)]
     return train_idx
 
@@ -556,16 +565,16 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
                    out: Path) -> dict:
     """Evidence grids from the training poses' cloud points (corrected for the cameras), the
     bound calibrated on validation poses; written to the run folder (``RunFolder.evidence``)."""
-    ec = cfg.evidence
+    ec = cfg.fast.evidence
     model.eval()
-    S = cfg.samples.surface
+    S = cfg.fast.samples.surface
     pick = np.random.default_rng(np.random.SeedSequence([cfg.seed, 41])).permutation(len(data_tr.x))[: ec.poses]
     x = torch.from_numpy(data_tr.x[pick, :S])
     if calib is not None:
         x = calib(x, torch.from_numpy(data_tr.cam[pick, :S]))
     grids, lows = build_evidence(model, x.numpy(), data_tr.q[pick], ec)
     val = np.asarray(split["val"][: ec.calibration_poses] or split["train"][: ec.calibration_poses])
-    dv = _FastData(ds, val, norm, cfg.samples, cfg.seed + 3, False)
+    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False)
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
@@ -591,11 +600,9 @@ def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None
     if raw.get("preset") != "fast":
         raise SelfModelError(f"{run.path} is a {raw.get('preset')} run: only fast runs have an error bound")
     ds = Dataset(data) if data is not None else Dataset(run.read().dataset_folder(None))
-    tc = dict(raw["train_config"])
-    samples = {k: tuple(v) if isinstance(v, list) else v for k, v in tc.get("samples", {}).items()}
-    ev_cfg = evidence or EvidenceConfig(**tc.get("evidence", {}))
-    cfg = replace(PRESETS["fast"], seed=int(tc.get("seed", 0)), max_poses=int(tc.get("max_poses", 3000)),
-                  samples=SampleConfig(**samples), evidence=ev_cfg)
+    cfg = train_config_from_dict(raw["train_config"])
+    if evidence is not None:
+        cfg = replace(cfg, fast=replace(cfg.fast, evidence=evidence))
     norm = Normalizer.from_dict(raw["normalizer"])
     model = build_model("fast", norm, raw["model_config"])
     model.load_state_dict(load_tensors(run.weights))
@@ -607,19 +614,20 @@ def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None
             calib = CameraCalibration(c["rot"].shape[0])
             calib.load_state_dict(c)
     split = raw["split"]
-    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.samples, cfg.seed, False)
+    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.fast.samples, cfg.seed, False)
     t0 = time.perf_counter()
     bound = _make_evidence(model, calib, data_tr, ds, split, norm, cfg, run.path)
     bound["seconds"] = round(time.perf_counter() - t0, 2)
     raw["bound"] = bound
-    raw["train_config"]["evidence"] = asdict(ev_cfg)
+    stored = raw["train_config"]  # its evidence settings, where its layout keeps them (see train_config_from_dict)
+    (stored["fast"] if isinstance(stored.get("fast"), dict) else stored)["evidence"] = asdict(cfg.fast.evidence)
     write_run(run.path, raw)
     return bound
 
 
 def _fast_loss(model, x, t, q, cfg: TrainConfig, norm: Normalizer, kind=None, cam=None):
-    tau = norm.distance_to_net(cfg.truncation_m)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and x.device.type == "cpu"):
+    tau = norm.distance_to_net(cfg.fast.truncation_m)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.fast.bf16 and x.device.type == "cpu"):
         pred = model(x, q, cam).float()
     far = t.abs() >= tau
     # near the surface: L1 to the target; far away: only "at least tau, on the right side";
@@ -675,6 +683,56 @@ def validate(model, data, cfg: TrainConfig, norm: Normalizer, dev) -> dict:
 
 
 def preset_config(name: str, **overrides) -> TrainConfig:
+    """The preset ``name`` with ``overrides`` of :class:`TrainConfig` fields (None: the preset's
+    value). A nested setting takes a dataclass, or a dict of the fields to change in the
+    preset's: ``preset_config("fast", minutes=5, fast={"max_poses": 100, "samples": {"surface": 512}})``."""
     if name not in PRESETS:
         raise SelfModelError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+    return _merged(PRESETS[name], {k: v for k, v in overrides.items() if v is not None}, strict=True)
+
+
+def train_config_from_dict(d: dict) -> TrainConfig:
+    """The :class:`TrainConfig` of a run.json ``train_config`` (written by ``asdict``): the
+    current layout, with the fast preset's settings under ``fast``, or the earlier flat one,
+    with them at the top level. Settings the record lacks are its preset's; keys this version
+    does not know are ignored; JSON lists become tuples."""
+    if not isinstance(d, dict):
+        raise SelfModelError(f"a run's train_config must be a JSON object; got {type(d).__name__}")
+    d = dict(d)
+    nested = d.get("fast")
+    fast = dict(nested) if isinstance(nested, dict) else {}
+    for k in _FAST_FIELDS:  # the flat layout (before FastTrainConfig)
+        if k in d:
+            fast.setdefault(k, d.pop(k))
+    d["fast"] = fast
+    base = PRESETS.get(d.get("preset"), PRESETS["fast"])
+    try:
+        return _merged(base, d, strict=False)
+    except (TypeError, ValueError) as e:
+        raise SelfModelError(f"a run's train_config cannot be read: {e}") from None
+
+
+_FAST_FIELDS = frozenset(f.name for f in fields(FastTrainConfig))
+
+
+def _merged(base, changes: dict, strict: bool, where: str = ""):
+    """``base`` (a dataclass) with ``changes``: a dict given for a nested dataclass changes the
+    fields it names in ``base``'s; lists become tuples. ``strict``: an unknown name is an error
+    (else it is ignored)."""
+    names = {f.name for f in fields(base)}
+    unknown = sorted(set(changes) - names)
+    if unknown and strict:
+        hint = " (the fast preset's settings are under fast=...)" if not where and set(unknown) & _FAST_FIELDS else ""
+        raise SelfModelError(f"unknown training setting {where}{unknown[0]}{hint}; "
+                             f"{type(base).__name__} has: {', '.join(sorted(names))}")
+    kw = {}
+    for k in names & set(changes):
+        v, cur = changes[k], getattr(base, k)
+        if isinstance(v, dict) and is_dataclass(cur):
+            v = _merged(cur, v, strict, f"{where}{k}.")
+        kw[k] = _tuples(v)
+    return replace(base, **kw)
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
