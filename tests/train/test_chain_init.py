@@ -18,7 +18,9 @@ def _box_points(rng, centre, half, n):
 
 
 def _chain_clouds(rng, q, axes, points, parts):
-    """Each pose's cloud: part k moved by joints 1..k (product of exponentials, home = q 0)."""
+    """Each pose's cloud: part k moved by joints 1..k (product of exponentials, home = q 0). A
+    part given as a function of ``rng`` is sampled anew in every pose (a camera sees other
+    points of a surface in every pose)."""
     clouds = []
     for qi in q:
         pts = [parts[0]]
@@ -27,7 +29,8 @@ def _chain_clouds(rng, q, axes, points, parts):
             Rj = rotation_about(a, np.array([qi[k]]))[0]
             tj = p - Rj @ p
             R, t = R @ Rj, R @ tj + t
-            pts.append(parts[k + 1] @ R.T + t)
+            part = parts[k + 1](rng) if callable(parts[k + 1]) else parts[k + 1]
+            pts.append(part @ R.T + t)
         clouds.append(np.concatenate(pts))
     return np.stack(clouds)
 
@@ -85,7 +88,8 @@ def test_tilted_axes_and_an_invisible_flange_joint():
     parts = [_box_points(rng, (0, 0, 0.05), (0.06, 0.06, 0.05), 400),
              _box_points(rng, (0, 0, 0.15), (0.03, 0.03, 0.05), 200),
              _box_points(rng, (0.12, 0, 0.2), (0.1, 0.02, 0.03), 400),
-             _cylinder_points(rng, (0.25, 0, 0.2), a2, 0.03, 0.02, 300)]   # the flange
+             # the flange, a cylinder turned about its own axis: other points of it in every pose
+             lambda r: _cylinder_points(r, (0.25, 0, 0.2), a2, 0.03, 0.02, 300)]
     q = rng.uniform([-2.5, -1.2, -3.0], [2.5, 1.2, 3.0], (800, 3))
     clouds = _chain_clouds(rng, q, axes, points, parts)
     est = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
@@ -96,9 +100,10 @@ def test_tilted_axes_and_an_invisible_flange_joint():
         assert np.linalg.norm(d - (d @ axes[j]) * axes[j]) < 0.01, est.points_m
     assert est.observed.tolist() == [True, True, False]
     assert est.part_radii_m[3] == 0.0
-    # told to assume the serial chain, the flange's axis is the one that keeps its cylinder still
+    # told to assume the serial chain: the same axes (the flange's is not in the data: the
+    # cylinder is the same in every pose whatever it turns about)
     chain = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig(structure="chain"))
-    for j in range(3):
+    for j in range(2):
         assert np.degrees(np.arccos(np.clip(abs(chain.axes[j] @ axes[j]), -1, 1))) < 2.5, chain.axes
 
 
@@ -149,3 +154,31 @@ def test_a_branched_body_with_a_slide_listed_in_any_order():
         if not prismatic[j]:
             d = est.points_m[j] - points[j]
             assert np.linalg.norm(d - (d @ axes[j]) * axes[j]) < 0.01, (j, est.points_m)
+
+
+def test_a_hand_rolled_about_its_own_downward_axis_with_two_fingers():
+    """A wrist that rolls a hand centred on its own axis, the axis pointing down (-z) at home,
+    and two fingers sliding on the hand (the panda's hand): the hand's centroid hardly moves
+    with the roll, so the regression cannot give the axis' sign, and no positive world axis
+    undoes the roll (undoing -z as +z doubles it); the roll and both slides are found."""
+    rng = np.random.default_rng(3)
+    # joint vector: [turret, finger_a, roll, finger_b]
+    parents = [-1, 2, 0, 2]
+    prismatic = [False, True, False, True]
+    axes = np.array([[0, 0, 1], [0, 1, 0], [0, 0, -1], [0, -1, 0]], float)
+    points = np.array([[0, 0, 0.1], [0.2, 0.05, 0.38], [0.2, 0, 0.45], [0.2, -0.05, 0.38]])
+    parts = [_box_points(rng, (0, 0, 0.05), (0.06, 0.06, 0.05), 400),      # static base
+             _box_points(rng, (0.1, 0, 0.42), (0.12, 0.03, 0.03), 400),     # turret and arm to the wrist
+             _box_points(rng, (0.2, 0.05, 0.37), (0.012, 0.01, 0.025), 150),  # finger a
+             _box_points(rng, (0.2, 0, 0.42), (0.025, 0.1, 0.02), 350),     # the hand, centred on the roll axis
+             _box_points(rng, (0.2, -0.05, 0.37), (0.012, 0.01, 0.025), 150)]  # finger b
+    hi = np.array([2.5, 0.04, 2.8, 0.04])
+    lo = np.array([-2.5, 0.0, -2.8, 0.0])
+    q = rng.uniform(lo, hi, (600, 4))
+    clouds = _tree_clouds(q, parents, prismatic, axes, points, parts)
+    est = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig(screen_points=15000))
+    assert est.parents.tolist() == parents, est.parents
+    assert est.prismatic.tolist() == prismatic
+    assert est.observed.all()
+    for j in range(4):
+        assert np.degrees(np.arccos(np.clip(abs(est.axes[j] @ axes[j]), -1, 1))) < 3.0, (j, est.axes)

@@ -15,11 +15,17 @@ its points pile up in the same voxels. Points that a frame already explains (the
 occupied in at least ``static_fraction`` of the poses in that frame) are set aside.
 
 1. **Structure, by greedy growth.** Every (joint, frame) pair not yet used is screened on a
-   small subset of the unexplained points: how much more concentrated (sum of squared voxel
-   counts) the points get when the joint is undone in that frame, as a rotation about its best
-   line or as a slide along its best direction. The best pair is accepted (lazily: its score
-   is re-measured on the current points first), the joint estimated in full (below), its frame
-   added, and its part's points explained. A joint whose best pair gains nothing moved nothing
+   small subset of the unexplained points: how much the points that get more crowded (the
+   number of points sharing their voxel) gain when the joint is undone in that frame, as a
+   rotation about its best line or as a slide along its best direction (each candidate
+   direction with both signs), beyond what the same undo with the joint's values shuffled
+   gains by chance. (Only the points that gain count: undoing one joint also spreads the
+   points of other parts, and a part that moves little, such as a finger, would lose as much
+   as it wins.) The best pair is accepted (lazily: its score is re-measured on the current
+   points first; when an ancestor frame scores within ``tie_margin`` of it, the ancestor: the
+   simpler tree), the joint estimated in full (below), its frame added, and its part's points
+   explained: those static in the new frame, except voxels whose occupancy depends on a joint
+   not placed yet (a finger on a hand). A joint whose best pair gains nothing moved nothing
    the cameras saw: it is reported *unobserved* (placed where it gains most, with an empty
    part). A joint accepted before its true parent (a small parent link) is then re-parented:
    with its line fixed, every frame that is not its descendant is tried, and the structure is
@@ -101,6 +107,21 @@ class ChainInitConfig:
     min_gain: float = 0.02
     """A joint whose best undo raises the concentration of the unexplained points by less than this
     fraction moved nothing the cameras saw (reported unobserved)."""
+    moved_gain: float = 1.5
+    """A point moves with an accepted slide when undoing it makes the point's voxel occupied in
+    this many times more poses (a slide is short: the points of a neighbouring part, shifted a
+    little at random, often get a little more crowded by chance). A turn takes every point it
+    makes more crowded."""
+    dependence_bins: int = 4
+    """A voxel static in a frame is left unexplained when its occupancy depends on a joint not
+    placed yet: tested over this many equal shares of that joint's range (0: no test)."""
+    dependence_ratio: float = 0.3
+    """... when in one share it is occupied less than this fraction of the other poses' rate ..."""
+    dependence_p: float = 1e-6
+    """... and that is this unlikely by chance (binomial tail, times the shares)."""
+    tie_margin: float = 0.1
+    """A joint goes to an ancestor of its best frame when that frame's gain is within this fraction
+    of the best (the tree nearest the base that explains the data)."""
     reparent_margin: float = 0.25
     """A joint moves to another parent frame when its part's points get this fraction more
     concentrated there."""
@@ -185,6 +206,11 @@ class _Voxels:
         vk, count = np.unique(pairs[:, 0], return_counts=True)
         return count[np.searchsorted(vk, k)]
 
+    def point_counts(self, P: np.ndarray) -> np.ndarray:
+        """For each point of P (M, 3): how many points of P share its voxel."""
+        _, inv, c = np.unique(self.keys(P), return_inverse=True, return_counts=True)
+        return c[inv]
+
     def static_keys(self, P: np.ndarray, pose: np.ndarray, min_poses: float) -> np.ndarray:
         """Voxel keys occupied in at least ``min_poses`` poses."""
         k = self.keys(P)
@@ -196,13 +222,21 @@ class _Voxels:
 class _LineSearch:
     """Coarse-to-fine search of a joint's axis (a line to turn about, or a direction to slide
     along) maximizing the concentration of points P (M, 3) with each one's motion by q (M,)
-    undone."""
+    undone.
 
-    def __init__(self, vox: _Voxels, P: np.ndarray, q: np.ndarray, cfg: ChainInitConfig, prismatic: bool = False):
+    ``gain_only``: maximize instead what the points that get more crowded gain (the sum over
+    points of the rise, where positive, of how many points share their voxel). Among points of
+    several parts, undoing one joint crowds its own part and spreads the others; the plain
+    concentration counts the spreading against the joint, and a part that moves little (a
+    finger's short slide) spreads about as much as its own part gains."""
+
+    def __init__(self, vox: _Voxels, P: np.ndarray, q: np.ndarray, cfg: ChainInitConfig, prismatic: bool = False,
+                 gain_only: bool = False):
         self.vox, self.P, self.q, self.cfg, self.prismatic = vox, P, q, cfg, prismatic
         # the angles are fixed during a search: their cosines and sines once
         self.c, self.s = np.cos(-q)[:, None], np.sin(-q)[:, None]
         self._key: bytes | None = None
+        self._before = vox.point_counts(P) if gain_only else None
 
     def undo(self, a: np.ndarray, p: np.ndarray) -> np.ndarray:
         if self.prismatic:
@@ -221,7 +255,9 @@ class _LineSearch:
         return self._RP + (1.0 - self.c) * u - self.s * w
 
     def score(self, a: np.ndarray, p: np.ndarray) -> float:
-        return self.vox.concentration(self.undo(a, p))
+        if self._before is None:
+            return self.vox.concentration(self.undo(a, p))
+        return float(np.maximum(self.vox.point_counts(self.undo(a, p)) - self._before, 0).sum(dtype=np.float64))
 
     def position(self, a, p, stages):
         if self.prismatic:  # a slide has no line to place
@@ -350,8 +386,10 @@ class _Estimator:
         Xf = _apply(Rs, ts, self.X)
         occ = vox.occupancy(Xf[ok], self.pose_s[ok])
         level = float(np.percentile(occ, 95)) if len(occ) else 0.0
-        keys = vox.static_keys(Xf[ok], self.pose_s[ok],
-                               max(cfg.static_fraction * len(self.X), cfg.static_min_poses, cfg.static_relative * level))
+        pairs = np.unique(np.stack([vox.keys(Xf[ok]), self.pose_s[ok]], 1), axis=0)  # (voxel, pose) once
+        vk, count = np.unique(pairs[:, 0], return_counts=True)
+        static = count >= max(cfg.static_fraction * len(self.X), cfg.static_min_poses, cfg.static_relative * level)
+        keys = vk[static & ~self._moved_by_others(pairs, vk, count)]
         st = ok & np.isin(vox.keys(Xf), keys)
         pts = Xf[st]
         k = f + 1
@@ -369,6 +407,37 @@ class _Estimator:
             self.mask_c[s : s + 2048][np.isin(vox.keys(Yf), keys)] = False
         return int(st.sum())
 
+    def _moved_by_others(self, pairs: np.ndarray, vk: np.ndarray, count: np.ndarray) -> np.ndarray:
+        """(len(vk),) bool: the voxels (sorted keys ``vk``, occupied in ``count`` poses; ``pairs``
+        the (voxel, pose) occupancies) whose occupancy depends on a joint not placed yet: in some
+        part of that joint's range (one of ``dependence_bins`` equal shares of the poses) they are
+        occupied far less often than the other poses predict. A finger that slides a few
+        centimetres on its hand is static in the hand's frame often enough to pass for the hand;
+        its voxels are empty whenever the finger is elsewhere, so they are left for its own joint."""
+        from scipy.stats import binom
+
+        cfg = self.cfg
+        rest = [j for j in range(self.dof) if j not in self.found]
+        flag = np.zeros(len(vk), bool)
+        nb = cfg.dependence_bins
+        if not rest or not len(vk) or nb < 2:
+            return flag
+        vi = np.searchsorted(vk, pairs[:, 0])
+        m = len(self.X)
+        for j in rest:
+            qj = self.Qs[:, j]
+            b_pose = np.searchsorted(np.quantile(qj, np.linspace(0, 1, nb + 1)[1:-1]), qj, side="right")
+            share = np.bincount(b_pose, minlength=nb) / m
+            if share.min() < 0.5 / nb:  # a joint that barely moves (or stays at a limit): no test
+                continue
+            c = np.bincount(vi * nb + b_pose[pairs[:, 1]], minlength=len(vk) * nb).reshape(-1, nb)
+            ratio = c / (count[:, None] * share[None, :])
+            b = ratio.argmin(1)
+            low = ratio[np.arange(len(vk)), b] < cfg.dependence_ratio
+            p = binom.cdf(c[np.arange(len(vk)), b], count, share[b]) * nb
+            flag |= low & (p < cfg.dependence_p)
+        return flag
+
     def unexplained(self, n: int) -> np.ndarray:
         idx = np.flatnonzero(self.mask.reshape(-1))
         if len(idx) > n:
@@ -377,11 +446,17 @@ class _Estimator:
 
     # ----- candidates ----------------------------------------------------------------------
     def directions(self, a_reg: np.ndarray, prismatic: bool) -> list[np.ndarray]:
-        out = [a_reg / np.linalg.norm(a_reg)]
-        for c in [*(self.axes[k] for k in self.found if self.prismatic[k] == prismatic), *np.eye(3)]:
+        """Candidate axis directions, the regression's first, each with both signs: undoing a
+        turn (or a slide) along ``-a`` is another motion than along ``a``, and the regression's
+        sign is not reliable when the part's centroid lies near the axis (a hand rolled about
+        its own axis), nor are the signs of the other joints' axes or the world axes."""
+        a0 = a_reg / np.linalg.norm(a_reg)
+        out = [a0]
+        for c in [-a0, *(self.axes[k] for k in self.found if self.prismatic[k] == prismatic), *np.eye(3)]:
             c = c / np.linalg.norm(c)
-            if all(abs(float(c @ o)) < 0.995 for o in out):
-                out.append(c)
+            for s in (c, -c):  # a world axis 5 deg from the regression's is still worth a try
+                if all(float(s @ o) < 0.9995 for o in out):
+                    out.append(s)
         return out
 
     def inter(self, j: int) -> list[int]:
@@ -394,29 +469,44 @@ class _Estimator:
             out += sorted(level)
         return out[: self.cfg.interactions]
 
-    def screen(self, j: int, f: int, idx: np.ndarray, base: float, scale: float) -> tuple[float, bool, np.ndarray, np.ndarray]:
-        """Quick score of undoing joint j in frame f: (gain, prismatic, axis, point); the gain is
-        the concentration won over frame f's, as a fraction of ``scale`` (the same points'
-        concentration in the world frame, so that gains in different frames compare)."""
+    def screen(self, j: int, f: int, idx: np.ndarray, scale: float, searched_null: bool = False
+               ) -> tuple[float, bool, np.ndarray, np.ndarray]:
+        """Quick score of undoing joint j in frame f: (gain, prismatic, axis, point). The gain is
+        what the points that get more crowded gain (:class:`_LineSearch`, ``gain_only``) beyond
+        chance, as a fraction of ``scale`` (the same points' concentration in the world frame, so
+        that gains in different frames compare). Chance is the same undo with the joint's values
+        shuffled among the points: at the candidate's line (to rank candidates), or, with
+        ``searched_null``, the best that the same search finds with shuffled values (the search
+        picks the best of many lines, and picks chance gains with them: the test of whether a
+        joint moves anything the cameras saw)."""
         P = self.frame_points(f, idx)
         q = self.Qs[self.pid[idx], j]
         C, seen = self.centroids(f)
         best = (-np.inf, False, np.eye(3)[2], P.mean(0))
         centre = P.mean(0)
+        perm = np.random.default_rng(np.random.SeedSequence([j, f + 1, len(idx), 31])).permutation(len(q))
+        chance = 0.0
         for pri in (False, True):  # a turn, then a slide
             if len(C) < 20:
                 a_reg, p_reg = np.eye(3)[2], centre
             else:
                 a_reg, p_reg, _ = _regression_axis(C, self.Qc[seen], j, [], pri)
-            search = _LineSearch(self.vox, P, q, self.cfg, pri)
+            search = _LineSearch(self.vox, P, q, self.cfg, pri, gain_only=True)
+            null = _LineSearch(self.vox, P, q[perm], self.cfg, pri, gain_only=True)
             for i, c in enumerate(self.directions(a_reg, pri)):
                 p0 = p_reg if i == 0 else centre - c * float(centre @ c)
                 p, sc = search.position(c, p0, self.cfg.search[: self.cfg.screen_stages])
-                if not pri:
-                    c, sc = search.direction(c, p, self.cfg.tilt_search[:1])
-                gain = (sc - base) / scale
+                c, sc = search.direction(c, p, self.cfg.tilt_search[:1])
+                if searched_null:
+                    pn, _ = null.position(c, p0, self.cfg.search[: self.cfg.screen_stages])
+                    chance = max(chance, null.direction(c, pn, self.cfg.tilt_search[:1])[1])
+                    gain = sc / scale
+                else:
+                    gain = (sc - null.score(c, p)) / scale
                 if gain > best[0]:
                     best = (gain, pri, c, p)
+        if searched_null:
+            best = (best[0] - chance / scale, *best[1:])
         return best
 
     # ----- one joint in full ---------------------------------------------------------------
@@ -433,7 +523,7 @@ class _Estimator:
         P_all, pid = self.frame_points(f, idx), self.pid[idx]
         q_all = self.Qs[pid, j]
         sub = self.rng.choice(len(idx), min(cfg.screen_points, len(idx)), replace=False)
-        screen = _LineSearch(vox, P_all[sub], q_all[sub], cfg, prismatic)
+        screen = _LineSearch(vox, P_all[sub], q_all[sub], cfg, prismatic, gain_only=True)
         centre = P_all[sub].mean(0)
         starts = [(c, p_reg if i == 0 else centre - c * float(centre @ c)) for i, c in enumerate(self.directions(a_reg, prismatic))]
         if hint is not None:  # the screen compared the candidates already: its best and the regression's
@@ -445,10 +535,11 @@ class _Estimator:
                 best = cand
         a, p = best[0], best[1]
         # refine on the points the undo makes more concentrated (not the ones an earlier frame explains better)
-        gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > vox.occupancy(P_all, pid)
+        ratio = cfg.moved_gain if prismatic else 1.0
+        gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
         if gain.sum() >= 200:
             a, p, _ = _LineSearch(vox, P_all[gain], q_all[gain], cfg, prismatic).refine(a, p, cfg.refine_rounds, first=False)
-            gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > vox.occupancy(P_all, pid)
+            gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
         if prismatic and gain.any():
             p = P_all[gain].mean(0)
         self.parents[j], self.prismatic[j] = f, prismatic
@@ -458,38 +549,50 @@ class _Estimator:
         self.found.append(j)
         moved = np.zeros(self.X.shape[:2], bool)
         moved.reshape(-1)[idx[gain]] = True
+        saved = (self.mask.copy(), self.mask_c.copy())
         n = self.explain(j, moved)
-        if prismatic:
-            self._slide_direction(j, f)
+        if prismatic and self._slide_direction(j, f):
+            # the part explained again with the finer direction (the rough one left part of it smeared)
+            self.mask, self.mask_c = saved
+            gain = vox.occupancy(_undo_points(P_all, True, self.axes[j], p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
+            moved[:] = False
+            moved.reshape(-1)[idx[gain]] = True
+            n = self.explain(j, moved)
         return n
 
-    def _slide_direction(self, j: int, f: int) -> None:
+    def _slide_direction(self, j: int, f: int) -> bool:
         """A slide is short against the voxels, so the alignment places its direction only
-        roughly: in the parent's frame the centroid of the part's own points moves by q a, and
-        a regression of the per-pose centroids on q gives ``a`` finely."""
+        roughly (and the points it explains are the ones that agree with that rough direction).
+        In the parent's frame the centroid of whatever lies in the ball that the part sweeps
+        moves by q a times the part's share of those points (the parent's own static points
+        there, and other parts that move with other joints, dilute it but do not turn it): a
+        regression of the per-pose centroids on q gives ``a`` finely. True when it changed the axis."""
         own = self.explained.get(j, np.zeros(0, np.int64))
         if len(own) < 50:
-            return
-        pid = self.pid[own]
-        P = self.frame_points(f, own)
-        poses, inv, cnt = np.unique(pid, return_inverse=True, return_counts=True)
+            return False
+        q_all = self.Qs[:, j]
+        a0 = self.axes[j]
+        c0 = self.centres[j + 1] + a0 * float(np.mean(q_all))
+        r = 2.0 * self.radii[j + 1] + 0.5 * float(q_all.max() - q_all.min())
+        Xf = _apply(*self.frames[f][:2], self.X)
+        inside = np.square(Xf - c0).sum(-1) <= r * r
+        cnt = inside.sum(1)
         keep = cnt >= 5
         if keep.sum() < 10:
-            return
-        C = np.zeros((len(poses), 3))
-        np.add.at(C, inv, P)
-        C = C[keep] / cnt[keep, None]
-        q = self.Qs[poses[keep], j]
+            return False
+        C = (Xf * inside[..., None]).sum(1)[keep] / cnt[keep, None]
+        q = q_all[keep]
         F = np.stack([np.ones_like(q), q], 1)
         A, *_ = np.linalg.lstsq(F, C, rcond=None)
         a = A[1]
-        if not np.isfinite(a).all() or np.linalg.norm(a) < 0.5:  # not a clean slide of the whole part
-            return
+        if not np.isfinite(a).all() or np.linalg.norm(a) < 0.05 or float(a @ a0) <= 0:
+            return False  # no clear slide of the part (or one against the alignment's): keep the alignment's
         a = a / np.linalg.norm(a)
         self.axes[j] = a  # with its sign: the centroid moves by +q a
         Rs, ts, Rc, tc = self.frames[f]
         p = self.points[j]
         self.frames[j] = (*_compose(Rs, ts, True, self.axes[j], p, self.Qs[:, j]), *_compose(Rc, tc, True, self.axes[j], p, self.Qc[:, j]))
+        return True
 
     def unobserved(self, j: int, f: int, prismatic: bool, a: np.ndarray, p: np.ndarray) -> None:
         """A joint whose motion nobody saw: its frame for later joints, an empty part."""
@@ -534,21 +637,30 @@ class _Estimator:
             idx = self.unexplained(cfg.discovery_points)
             if len(idx) < 50:
                 break
-            base = {f: self.vox.concentration(self.frame_points(f, idx)) for f in self.frames}
+            scale = self.vox.concentration(self.frame_points(-1, idx))
             for f in self.frames:
                 for j in remaining:
                     if (j, f) not in scores:
-                        scores[(j, f)] = self.screen(j, f, idx, base[f], base[-1])
+                        scores[(j, f)] = self.screen(j, f, idx, scale)
             while True:  # lazy greedy: re-measure the best on the current points
                 (j, f), s = max(scores.items(), key=lambda kv: kv[1][0])
-                fresh = self.screen(j, f, idx, base[f], base[-1])
+                fresh = self.screen(j, f, idx, scale)
                 scores[(j, f)] = fresh
                 others = [v[0] for k, v in scores.items() if k != (j, f)]
                 if not others or fresh[0] >= max(others) - 1e-12:
                     break
+            # the simpler tree when two frames explain the joint about equally: the frame nearest
+            # the base (two legs whose hip axes are collinear are no evidence that one carries the other)
+            anc = f
+            while anc >= 0:
+                anc = int(self.parents[anc])
+                alt = self.screen(j, anc, idx, scale)
+                scores[(j, anc)] = alt
+                if alt[0] >= (1.0 - cfg.tie_margin) * fresh[0]:
+                    f, fresh = anc, alt
             _log.debug("joint %d on frame %d: gain %.4f (next: %s)", j, f, fresh[0],
                        sorted(((k, round(float(v[0]), 3)) for k, v in scores.items() if k != (j, f)), key=lambda x: -x[1])[:4])
-            if fresh[0] < cfg.min_gain:
+            if fresh[0] < cfg.min_gain or self.screen(j, f, idx, scale, searched_null=True)[0] < cfg.min_gain:
                 break
             self.accept(j, f, fresh[1], (fresh[2], fresh[3]))
             remaining.discard(j)
