@@ -204,6 +204,19 @@ class _FastData:
         cameras = rig_cameras(ds)
         has_ids = bool(cameras) and ds.has_camera_ids
         lo, hi = ds.bounds_m
+        self.noise_m = None
+        if cfg.denoise and has_ids and len(idx):
+            # how noisy is the depth? the same fits on a few poses (a clean cloud skips them)
+            from .samples import denoise_along_rays
+
+            Ts = np.stack([c.T_world_camera() for c in cameras])
+            few = idx[np.unique(np.linspace(0, len(idx) - 1, min(6, len(idx))).astype(int))]
+            P, C = ds.gather("points_m", few), ds.gather("camera", few)
+            self.noise_m = float(np.median([denoise_along_rays(P[k], C[k], Ts, cfg.denoise_k, cfg.denoise_clip)[2].max()
+                                            for k in range(len(few))]))
+            if self.noise_m < cfg.denoise_min_noise_m:
+                cfg = replace(cfg, denoise=False, fit_normals=False)
+        self.denoised = bool(cfg.denoise and has_ids)
         chunk = 64
         bar = tqdm(total=len(idx), desc="targets", unit="pose", disable=not progress, file=sys.stderr, mininterval=0.5)
         for s in range(0, len(idx), chunk):
@@ -452,6 +465,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
         data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress)
         data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False)
+        if data_tr.noise_m is not None:  # what the targets were made from (see SampleConfig.denoise)
+            record["depth_noise"] = {"estimated_m": round(data_tr.noise_m, 6), "denoised": data_tr.denoised}
     else:
         data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)

@@ -4,8 +4,8 @@ For each pose, query points are drawn near the cloud (cloud points pushed along 
 normals by a random signed offset) and uniformly in the scene bounds, and each gets a
 target: the signed distance to the observed surface, estimated from the nearest observed
 point ``p`` with normal ``n``: within ``plane_radius_m`` of ``p`` the point-to-plane distance
-``n . (x - p)`` (accurate where the cloud is locally flat, exact on the cloud), farther away
-``sign(n . (x - p)) * |x - p|``. The cloud points themselves are targets of 0. No true
+``n . (x - p)`` (accurate where the cloud is locally flat, exact on the cloud; the median of it
+over the ``target_k`` nearest points, see below), farther away ``sign(n . (x - p)) * |x - p|``. The cloud points themselves are targets of 0. No true
 geometry is read: only the dataset's points and normals, and the cameras' nominal poses.
 
 **What the cameras saw through.** A pose's cloud only shows the surfaces some camera saw; a
@@ -22,6 +22,21 @@ lies, so the loss asks only that the SDF lie between 0 and the target (``[min(0,
 instead of equal to it. Each
 part's network is shared by all poses, in the part's own frame, so a side that one pose hides
 is learned from the poses that show it.
+
+**Noisy depth.** A real depth camera's error lies along its rays and grows with distance (a
+D435 at 1.4 m: ~4 mm), as large as an arm's links are thin. Then the nearest observed point of
+a query is the one displaced most towards it, one noisy point's plane gives a wrong sign to a
+third of the targets 2-5 mm from the surface, and the targets' slope across the surface is a
+quarter of the true one: the belief comes out flat near its surface and fat (measured on wx200
+data of ``collect --noise``: the belief's SDF slope along the true normal 0.08, its volume
+outside the truth 11% of the true volume and inside it 9%). So each camera's points are first
+moved along their rays onto the local surface fitted to that camera's own points
+(``denoise``, :func:`denoise_along_rays`; normals from the same fits with ``fit_normals``), and
+a target is the median over the planes of the ``target_k`` nearest points. Measured on the same
+data (fast preset, 2,500 steps, one core, 6 test poses, against the true mesh): IoU 0.835 ->
+0.914, Chamfer-L1 (128^3) 2.98 -> 2.90 mm, SDF error within 1 cm 3.8 -> 2.8 mm, 1-5 cm 8.4 ->
+6.0 mm, the volume outside / inside the truth 11% / 9% -> 5.6% / 3.5%; clean data unchanged
+(IoU 0.950 -> 0.948, Chamfer-L1 2.51 -> 2.56 mm).
 """
 
 from __future__ import annotations
@@ -29,6 +44,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..errors import SelfModelError
 
 
 @dataclass(frozen=True)
@@ -53,6 +70,34 @@ class SampleConfig:
     """Samples that no camera saw through and farther than this from the cloud are unknown."""
     zbuffer_width: int = 160
     """Width (pixels) of the coarse z-buffers of the visibility test."""
+    denoise: bool = True
+    """Before any target is made, move each cloud point along the ray of the camera that saw
+    it onto the surface its ``denoise_k`` nearest points of the same camera outline (see
+    :func:`denoise_along_rays`). Needs the rig's cameras and the camera of every point;
+    without them the cloud is used as stored."""
+    denoise_min_noise_m: float = 0.003
+    """Denoise only when the depth noise that the fits find on a few training poses (the median
+    over the poses of the largest camera's) is at least this (metres); otherwise the cloud is
+    used as stored, and the fits' cost (about 0.15 s a pose) is saved. 0: always. The fits' spread
+    is not all noise: on the clean clouds of the built-in wx200 and a1 it is 0.1-2.3 mm (the
+    quadratics miss edges and small curved links), against 4.1-4.5 mm on wx200 with the D435-like
+    noise at 1.4 m; below the threshold the moves would reshape edges more than they remove noise."""
+    denoise_k: int = 64
+    """Neighbours (of the same camera) of each point's local fit."""
+    denoise_clip: float = 3.0
+    """A point moves at most this many times the noise level estimated from the fits' residuals
+    (per camera and pose), so that a clean cloud stays as it is."""
+    target_k: int = 8
+    """Nearest cloud points whose point-to-plane distances give a sample's target (their median;
+    see :func:`signed_distance_to_cloud`); 1: the nearest point's alone."""
+    fit_normals: bool = True
+    """With denoising: replace the stored normals by those of the local fits, turned towards
+    the camera that saw each point."""
+
+    def __post_init__(self):
+        if self.denoise_k < 6 or not self.denoise_clip > 0 or self.target_k < 1:
+            raise SelfModelError(f"sample settings: denoise_k >= 6, denoise_clip > 0 and target_k >= 1; got "
+                                 f"{self.denoise_k}, {self.denoise_clip}, {self.target_k}")
 
 
 #: Sample kinds: a signed target (regressed near the surface, a hinge far away), or an
@@ -101,29 +146,136 @@ class _ZBuffers:
         return free
 
 
-def signed_distance_to_cloud(x_m: np.ndarray, cloud_m: np.ndarray, normals: np.ndarray, plane_radius_m: float, tree=None):
-    """Estimated signed distance (M,) from points (M, 3) to the surface seen as a cloud."""
+def denoise_along_rays(cloud_m: np.ndarray, camera_of_point: np.ndarray, T_world_cameras: np.ndarray, k: int = 64,
+                       clip: float = 3.0, passes: int = 2, depth_weight: float = 0.25, stride: int = 4):
+    """The cloud (N, 3) with each point moved along its camera's ray onto the surface that the
+    nearby points seen by the same camera outline, that surface's unit normals (N, 3) turned
+    towards the camera, and the noise level (C,) of each camera along its rays, metres.
+
+    A depth camera's error lies along its rays: the pixel is exact, the depth is noisy. So the
+    depth of each camera's points is regressed on their image coordinates by local quadratics
+    (least squares is unbiased when only the regressed variable is noisy; a plane or quadric
+    fitted in 3-D is not, and a plane also shrinks every convex part), and each point takes the
+    fitted depth at its own pixel. Mixing cameras would not do: their noise and their residual
+    calibration errors differ. The quadratics are fitted at every ``stride``-th point of a
+    camera (an anchor) to its ``k`` nearest points, chosen by pixel and, weighted by
+    ``depth_weight``, by depth (chosen by their noisy depth alone, a point's neighbours would
+    share its error); each point takes its nearest anchor's fit. The noise level of a camera is
+    the robust spread (1.4826 x median absolute value) of the moves of its points; a second pass
+    refits without the neighbours whose depth is more than ``clip`` times it off the first fit
+    (another surface behind a depth edge, an outlier), and no point moves farther than ``clip``
+    times it, so that a clean cloud, whose moves are all near zero, stays put.
+    ``T_world_cameras`` (C, 4, 4): camera-to-world, OpenCV axes. Cameras with fewer than ``k``
+    points keep theirs (and their normals are NaN, for the caller to replace)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(cloud_m, np.float64)
+    cam = np.asarray(camera_of_point).astype(np.int64)
+    out, nrm = P.copy(), np.full_like(P, np.nan)
+    sigma = np.zeros(len(T_world_cameras))
+    for c, T in enumerate(np.asarray(T_world_cameras, np.float64)):
+        sel = np.flatnonzero(cam == c)
+        if len(sel) < max(k, 6):
+            continue
+        pc = (P[sel] - T[:3, 3]) @ T[:3, :3]  # camera frame
+        z = np.maximum(pc[:, 2], 1e-9)
+        ray = np.c_[pc[:, :2] / z[:, None], np.ones(len(z))]  # (a, b, 1): the pixel's ray, exact
+        key = np.c_[ray[:, :2] * np.median(z), depth_weight * z]
+        tree = cKDTree(key)
+        anc = np.arange(0, len(z), max(int(stride), 1))
+        _, nb = tree.query(key[anc], k=k)
+        z0 = z[anc]
+
+        def design(idx, a):  # (m, j, 6) monomials of the lateral offsets of points idx from anchors a
+            d = (ray[idx, :2] - ray[anc[a], None, :2]) * z0[a, None, None]
+            u, v = d[..., 0], d[..., 1]
+            return np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
+
+        A, zn = design(nb, np.arange(len(anc))), z[nb]
+        w = np.ones_like(zn)
+        _, own = cKDTree(key[anc]).query(key)  # each point's anchor
+        Ap = design(np.arange(len(z))[:, None], own)[:, 0]  # (n, 6)
+        for it in range(passes):
+            Aw = np.swapaxes(A * w[..., None], 1, 2)  # (m, 6, k)
+            beta = np.linalg.solve(Aw @ A + 1e-12 * np.eye(6), Aw @ zn[..., None])[..., 0]
+            move = np.sum(Ap * beta[own], axis=1) - z
+            s = 1.4826 * float(np.median(np.abs(move)))
+            if it + 1 < passes:
+                w = (np.abs(zn - (A @ beta[..., None])[..., 0]) <= clip * max(s, 1e-6)).astype(np.float64)
+        sigma[c] = s * float(np.median(np.linalg.norm(ray, axis=1)))
+        z_new = z + np.clip(move, -clip * s, clip * s)
+        # tangents of X(u, v) = Z(u, v) (a0 + u / z0, b0 + v / z0, 1) at the point's pixel
+        bo, u, v = beta[own], Ap[:, 1], Ap[:, 2]
+        zu = bo[:, 1] + 2 * bo[:, 3] * u + bo[:, 4] * v
+        zv = bo[:, 2] + bo[:, 4] * u + 2 * bo[:, 5] * v
+        f = (z_new / z0[own])[:, None]
+        tu = zu[:, None] * ray + f * np.array([1.0, 0.0, 0.0])
+        tv = zv[:, None] * ray + f * np.array([0.0, 1.0, 0.0])
+        n = np.cross(tu, tv)
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n[np.sum(n * ray, axis=1) > 0] *= -1  # towards the camera
+        out[sel] = (z_new[:, None] * ray) @ T[:3, :3].T + T[:3, 3]
+        nrm[sel] = n @ T[:3, :3].T
+    return out, nrm, sigma
+
+
+def corrected_cloud(cloud_m: np.ndarray, normals: np.ndarray, camera_of_point: np.ndarray, corrections):
+    """The cloud (N, 3) and normals (N, 3) with each camera's points moved by its correction:
+    ``corrections`` = (rotation vectors (C, 3) rad, translations (C, 3) m, pivot (3,) m), to
+    first order ``p + w x (p - s) + t`` as :class:`~selfmodel.train.calibration.CameraCalibration`
+    moves them (e.g. the registration's estimate, :class:`~selfmodel.train.registration.CameraRegistration`)."""
+    w, t, s = (np.asarray(a, np.float64) for a in corrections)
+    c = np.asarray(camera_of_point).astype(np.int64)
+    wc = w[c]
+    p = cloud_m + np.cross(wc, cloud_m - s) + t[c]
+    n = normals + np.cross(wc, normals)
+    return p, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def signed_distance_to_cloud(x_m: np.ndarray, cloud_m: np.ndarray, normals: np.ndarray, plane_radius_m: float, tree=None,
+                             k: int = 1):
+    """Estimated signed distance (M,) from points (M, 3) to the surface seen as a cloud.
+
+    ``k`` > 1: within ``plane_radius_m`` the median of the point-to-plane distances to the ``k``
+    nearest points (the sign beyond it also theirs): the nearest of many noisy points is the one
+    displaced most towards the query, so that one point's plane places the surface too near."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(cloud_m) if tree is None else tree
-    d, i = tree.query(x_m)
-    diff = x_m - cloud_m[i]
-    plane = np.sum(diff * normals[i], axis=1)
-    return np.where(d <= plane_radius_m, plane, np.sign(plane) * d)
+    if k <= 1:
+        d, i = tree.query(x_m)
+        diff = x_m - cloud_m[i]
+        plane = np.sum(diff * normals[i], axis=1)
+        return np.where(d <= plane_radius_m, plane, np.sign(plane) * d)
+    d, i = tree.query(x_m, k=k)
+    plane = np.median(np.einsum("mkd,mkd->mk", x_m[:, None] - cloud_m[i], normals[i]), axis=1)
+    return np.where(d[:, 0] <= plane_radius_m, plane, np.sign(plane) * d[:, 0])
 
 
 def pose_samples(cloud_m: np.ndarray, normals: np.ndarray, bounds_min_m, bounds_max_m, cfg: SampleConfig,
-                 rng: np.random.Generator, cameras=None, camera_of_point: np.ndarray | None = None):
+                 rng: np.random.Generator, cameras=None, camera_of_point: np.ndarray | None = None,
+                 corrections=None):
     """Query points (S, 3) in world metres, their targets (S,), their kinds (S,) int8
     (:data:`KIND_TARGET` or :data:`KIND_BOUND`) and the camera (S,) int8 whose point each
     sample was drawn from (-1: a uniform sample, or cameras unknown), for one pose.
 
     ``cameras``: the rig's :class:`~selfmodel.collect.rig.CameraConfig` s (nominal poses), for
     the visibility test; None: every sample gets a signed target. ``camera_of_point`` (N,):
-    the camera that saw each cloud point, when the dataset knows it."""
+    the camera that saw each cloud point, when the dataset knows it. ``corrections``: the
+    cameras' estimated calibration errors (see :func:`corrected_cloud`; needs
+    ``camera_of_point``): the targets are made from the corrected cloud, so that the cameras
+    agree where they see the same surface, and the returned points are in that frame too
+    (whoever corrects the points of each camera later must not correct these again)."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(bounds_min_m, float), np.asarray(bounds_max_m, float)
+    if cfg.denoise and cameras and camera_of_point is not None:
+        Ts = np.array([c.T_world_camera() for c in cameras])
+        cloud_m, fitted, _ = denoise_along_rays(cloud_m, camera_of_point, Ts, cfg.denoise_k, cfg.denoise_clip)
+        if cfg.fit_normals:
+            normals = np.where(np.isfinite(fitted), fitted, normals)
+    if corrections is not None and camera_of_point is not None:
+        cloud_m, normals = corrected_cloud(cloud_m, normals, camera_of_point, corrections)
     n_pts = len(cloud_m)
     ks = rng.integers(0, n_pts, cfg.surface)
     surf = cloud_m[ks]
@@ -133,7 +285,7 @@ def pose_samples(cloud_m: np.ndarray, normals: np.ndarray, bounds_min_m, bounds_
     uni = rng.uniform(lo, hi, (cfg.uniform, 3))
     q = np.clip(np.concatenate([near, uni]), lo, hi)
     tree = cKDTree(cloud_m)
-    t = signed_distance_to_cloud(q, cloud_m, normals, cfg.plane_radius_m, tree)
+    t = signed_distance_to_cloud(q, cloud_m, normals, cfg.plane_radius_m, tree, cfg.target_k)
     kind = np.full(len(q), KIND_TARGET, np.int8)
     if cfg.free_space and cameras:
         free = _ZBuffers(cloud_m, cameras, cfg.zbuffer_width).seen_through(q, cfg.free_margin_m)
