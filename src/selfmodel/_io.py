@@ -47,6 +47,18 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
+def read_json_object(path: Path) -> dict:
+    """The JSON object in ``path``; an unreadable or malformed file is one clear :class:`SelfModelError` line."""
+    path = Path(path)
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise SelfModelError(f"cannot read {path}: {e}") from None
+    if not isinstance(rec, dict):
+        raise SelfModelError(f"{path} is malformed: expected a JSON object")
+    return rec
+
+
 def read_json_record(folder: Path, filename: str, fmt: str, what: str, required: tuple[str, ...]) -> dict:
     """Read ``folder/filename``, a JSON object whose ``format`` is ``fmt`` and which holds the
     ``required`` keys; every problem is one clear :class:`SelfModelError` line."""
@@ -70,4 +82,4 @@ def read_json_record(folder: Path, filename: str, fmt: str, what: str, required:
     return rec
 
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json_record"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json_object", "read_json_record"]

@@ -21,13 +21,12 @@ absolute paths, which read as they are).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .._io import atomic_write_bytes, atomic_write_json
+from .._io import atomic_write_bytes, atomic_write_json, read_json_object
 from ..collect.rig import RigConfig
 from ..data import Dataset
 from ..data.collect_job import collect_dataset
@@ -162,13 +161,7 @@ def read_experiment(path: str | Path) -> dict:
     p = Path(path)
     if p.is_dir():
         p = p / RunFolder.DAMAGE_EXPERIMENT
-    try:
-        rec = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise SelfModelError(f"cannot read {p}: {e}") from None
-    if not isinstance(rec, dict):
-        raise SelfModelError(f"{p} is malformed: expected a JSON object")
-    return _paths(rec, RunFolder(p.parent).resolve_path)
+    return _paths(read_json_object(p), RunFolder(p.parent).resolve_path)
 
 
 def experiment_text(result: dict) -> str:
@@ -178,9 +171,10 @@ def experiment_text(result: dict) -> str:
         d = row["diagnosis"]
         det = d["detection"]
         names = d["joint_names"]
+        units = d.get("joint_units") or ["deg"] * len(names)  # mm for a prismatic joint
         lines += [f"## {row['case']}", "", f"Diagnosis: **{row['summary']}**", ""]
         lines += ["| obs | error now (mm) | intact, same commands (mm) | gap (mm) | "
-                  + " | ".join(f"{n}: commanded -> inferred (deg)" for n in names) + " |",
+                  + " | ".join(f"{n}: commanded -> inferred ({u})" for n, u in zip(names, units)) + " |",
                   "|---|---|---|---|" + "---|" * len(names)]
         for i, (e, r, g) in enumerate(zip(det["errors_m"], det["reference_m"], det["gaps_m"])):
             qc = d["commanded_deg"][i]

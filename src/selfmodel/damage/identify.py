@@ -17,17 +17,21 @@ points no joint angles can explain, such as a new tool, from pulling the search)
 
 **Diagnosis over several observations.** With ``d_j`` the inferred minus the commanded angle
 of joint ``j`` (wrapped to +-180 deg), joint ``j`` is *off* in an observation when
-``|d_j| > angle_tol_deg``. When a set of observations is detected as changed:
+``|d_j| > angle_tol_deg``. A prismatic joint's value is a length (metres, see
+:attr:`selfmodel.query.SelfModel.joint_kinds`): it is not wrapped, it is off beyond
+``offset_tol_m``, searched with ``sigma0_m`` and probed by sliding it ``probe_slide_m``. When a
+set of observations is detected as changed:
 
 - the joint off in the largest share of observations, if that share is at least
   ``off_share`` and no other joint is off as often: a **broken motor**. If its inferred angles
-  stay within ``constant_tol_deg`` (median absolute deviation) of their median, the motor is
-  *stuck* at that median; otherwise it does not follow its commands (*joint fault*).
+  stay within ``constant_tol_deg`` (median absolute deviation; ``constant_tol_m`` for a
+  prismatic joint) of their median, the motor is *stuck* at that median (a prismatic joint: at
+  that position); otherwise it does not follow its commands (*joint fault*).
 - otherwise (every joint follows its commands, yet the error stays): a **topology change**.
   Points still unexplained at the inferred joints (``|sdf|`` above the larger of
   ``unexplained_m`` and twice the intact 99th percentile) are localized through the model
   alone: the explained points nearest to them (where the change attaches) are probed by
-  turning each joint by ``+-probe_deg``; the joints that move them (``|sdf|`` growing by more
+  turning each joint by ``+-probe_deg`` (sliding a prismatic one by ``+-probe_slide_m``); the joints that move them (``|sdf|`` growing by more
   than ``probe_m``) tell which part of the chain carries the change. Moved by every joint:
   "near the end effector".
 """
@@ -65,6 +69,8 @@ class SearchConfig:
     """Candidates per refinement round."""
     sigma0_deg: float = 4.0
     """Perturbation of the first refinement round (halved every round)."""
+    sigma0_m: float = 0.004
+    """... of a prismatic joint, metres (halved every round)."""
     truncation_m: float = 0.02
     """Per-point cap of |sdf| in the score."""
     batch: int = 512
@@ -81,8 +87,12 @@ class IdentifyConfig:
     """The search of each observation's joints."""
     angle_tol_deg: float = 3.0
     """A joint is off when its inferred angle differs from the commanded one by more."""
+    offset_tol_m: float = 0.003
+    """A prismatic joint is off when its inferred position differs from the commanded one by more (metres)."""
     constant_tol_deg: float = 3.0
     """A broken motor is stuck when its inferred angles stay this close to their median (MAD)."""
+    constant_tol_m: float = 0.003
+    """... a prismatic one, when its inferred positions do (metres)."""
     off_share: float = 0.5
     """Share of the observations where a joint must be off to be blamed."""
     unexplained_m: float = 0.01
@@ -94,6 +104,8 @@ class IdentifyConfig:
     search score by at least this fraction of the intact median prediction error."""
     probe_deg: float = 10.0
     """Joint turn of the localization probe."""
+    probe_slide_m: float = 0.01
+    """Slide of a prismatic joint in the localization probe (metres)."""
     probe_m: float = 0.003
     """A joint moves the attachment region when its |sdf| grows by more than this."""
     attach_points: int = 32
@@ -103,6 +115,17 @@ class IdentifyConfig:
 # ----------------------------------------------------------------------------------------
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _prismatic(model: SelfModel) -> np.ndarray:
+    """(dof,) bool: which joints slide (their values are metres)."""
+    return np.array([k == "prismatic" for k in model.joint_kinds], dtype=bool)
+
+
+def _difference(a: np.ndarray, b: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
+    """a - b per joint: wrapped to +-pi for a revolute joint, plain (metres) for a prismatic one."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    return np.where(prismatic, d, _wrap(d))
 
 
 def _scores(model: SelfModel, points: np.ndarray, Q: np.ndarray, cap: float, batch: int) -> np.ndarray:
@@ -139,7 +162,7 @@ def infer_joints(model: SelfModel, points_m: np.ndarray, q_commanded: np.ndarray
     s = _scores(model, coarse, Q, cfg.truncation_m, cfg.batch)
     elite = Q[np.argsort(s)[: cfg.elites]]
     es = _scores(model, fine, elite, cfg.truncation_m, cfg.batch)
-    sigma = math.radians(cfg.sigma0_deg)
+    sigma = np.where(_prismatic(model), cfg.sigma0_m, math.radians(cfg.sigma0_deg))
     for _ in range(cfg.rounds):
         k = np.arange(cfg.per_round) % len(elite)
         C = np.clip(elite[k] + rng.normal(0.0, sigma, (cfg.per_round, dof)), lo, hi)
@@ -234,11 +257,12 @@ def localize(model: SelfModel, points_m: np.ndarray, q: np.ndarray, unexplained_
     base = point_errors(model, A, q).mean()
     moved = []
     dof = len(q)
+    step = np.where(_prismatic(model), cfg.probe_slide_m, math.radians(cfg.probe_deg))
     for j in range(dof):
         grow = 0.0
         for sgn in (1.0, -1.0):
             qq = np.array(q, float)
-            qq[j] += sgn * math.radians(cfg.probe_deg)
+            qq[j] += sgn * step[j]
             grow = max(grow, point_errors(model, A, qq).mean() - base)
         moved.append(grow > cfg.probe_m)
     last = _deepest([j for j in range(dof) if moved[j]], _parents(model))
@@ -259,8 +283,10 @@ class Diagnosis:
     detection: Detection
     calibration: Calibration
     joint_names: tuple[str, ...]
+    joint_kinds: tuple[str, ...] = ()
+    """'revolute' or 'prismatic' per joint (empty: all revolute, records made before it existed)."""
     commanded_rad: tuple[tuple[float, ...], ...] = ()
-    """(B, dof) commanded joints."""
+    """(B, dof) commanded joints (radians; metres for a prismatic joint)."""
     inferred_rad: tuple[tuple[float, ...], ...] = ()
     """(B, dof) inferred joints (empty when identification did not run)."""
     residual_m: tuple[float, ...] = ()
@@ -271,19 +297,37 @@ class Diagnosis:
     """The broken motor's joint."""
     joint_index: int | None = None
     angle_deg: float | None = None
-    """The stuck angle (median of the inferred angles), degrees."""
+    """The stuck angle (median of the inferred angles), degrees (None for a prismatic joint)."""
     angle_spread_deg: float | None = None
     """Median absolute deviation of the broken motor's inferred angles, degrees."""
+    position_m: float | None = None
+    """A broken prismatic joint: the stuck position (median of the inferred ones), metres."""
+    position_spread_m: float | None = None
+    """... and the median absolute deviation of its inferred positions, metres."""
     localization: Localization | None = None
     indices: tuple[int, ...] = ()
     """Pose indices of the observations in their dataset."""
     seconds: float = 0.0
     """Time of the diagnosis."""
 
+    @property
+    def joint_units(self) -> tuple[str, ...]:
+        """How the record and the text give each joint: 'deg', or 'mm' for a prismatic joint."""
+        kinds = self.joint_kinds or ("revolute",) * len(self.joint_names)
+        return tuple("mm" if k == "prismatic" else "deg" for k in kinds)
+
+    def _display(self, rows) -> list[list[float]]:
+        """Joint values (rad / m) in :attr:`joint_units`."""
+        f = [1e3 if u == "mm" else 180.0 / math.pi for u in self.joint_units]
+        return [[x * k for x, k in zip(r, f)] for r in rows]
+
     def to_dict(self) -> dict:
+        """JSON-ready; ``commanded_deg`` and ``inferred_deg`` hold degrees, and millimetres for a
+        prismatic joint (``joint_units`` says which)."""
         d = asdict(self)
-        d["inferred_deg"] = [[math.degrees(x) for x in r] for r in self.inferred_rad]
-        d["commanded_deg"] = [[math.degrees(x) for x in r] for r in self.commanded_rad]
+        d["joint_units"] = list(self.joint_units)
+        d["inferred_deg"] = self._display(self.inferred_rad)
+        d["commanded_deg"] = self._display(self.commanded_rad)
         return d
 
     def text(self) -> str:
@@ -310,13 +354,14 @@ class Diagnosis:
                     f"from the modelled body"
                 )
             lines.append("")
-            head = ["obs", "error (mm)", "at inferred (mm)"] + [f"{n} cmd -> inferred (deg)" for n in self.joint_names]
+            head = ["obs", "error (mm)", "at inferred (mm)"] + [f"{n} cmd -> inferred ({u})"
+                                                                 for n, u in zip(self.joint_names, self.joint_units)]
             rows = []
-            for i, (qc, qi) in enumerate(zip(self.commanded_rad, self.inferred_rad)):
+            for i, (qc, qi) in enumerate(zip(self._display(self.commanded_rad), self._display(self.inferred_rad))):
                 rows.append(
                     [str(self.indices[i] if i < len(self.indices) else i), f"{det.errors_m[i] * 1e3:.2f}",
                      f"{self.residual_m[i] * 1e3:.2f}"]
-                    + [f"{math.degrees(a):7.1f} -> {math.degrees(b):7.1f}" for a, b in zip(qc, qi)]
+                    + [f"{a:7.1f} -> {b:7.1f}" for a, b in zip(qc, qi)]
                 )
             widths = [max(len(x) for x in col) for col in zip(head, *rows)]
             lines.append("  ".join(h.ljust(w) for h, w in zip(head, widths)))
@@ -340,9 +385,10 @@ def identify(model: SelfModel, obs: Observations, detection: Detection, calibrat
 
     t0 = time.perf_counter()
     names = tuple(model.joint_names)
+    pri = _prismatic(model)
     det, cal = detection, calibration
-    common = dict(detection=det, calibration=cal, joint_names=names, indices=tuple(obs.indices),
-                  commanded_rad=tuple(tuple(map(float, q)) for q in obs.joints_rad))
+    common = dict(detection=det, calibration=cal, joint_names=names, joint_kinds=tuple(model.joint_kinds),
+                  indices=tuple(obs.indices), commanded_rad=tuple(tuple(map(float, q)) for q in obs.joints_rad))
     search = det.damaged if run_search is None else run_search
     if not search:
         return Diagnosis(kind="intact", summary=_intact_summary(det), seconds=time.perf_counter() - t0, **common)
@@ -353,8 +399,8 @@ def identify(model: SelfModel, obs: Observations, detection: Detection, calibrat
         Qi.append(q)
     Qi = np.asarray(Qi)
     res = prediction_errors(model, Observations(Qi, obs.points_m), DetectConfig())
-    delta = _wrap(Qi - obs.joints_rad)
-    off = np.abs(delta) > math.radians(cfg.angle_tol_deg)
+    delta = _difference(Qi, obs.joints_rad, pri)
+    off = np.abs(delta) > np.where(pri, cfg.offset_tol_m, math.radians(cfg.angle_tol_deg))
     share = off.mean(axis=0)
     common.update(inferred_rad=tuple(tuple(map(float, q)) for q in Qi), residual_m=tuple(map(float, res)),
                   off_share=tuple(map(float, share)))
@@ -364,17 +410,27 @@ def identify(model: SelfModel, obs: Observations, detection: Detection, calibrat
     j = int(order[0])
     second = float(share[order[1]]) if len(share) > 1 else 0.0
     if share[j] >= cfg.off_share and share[j] > second:
-        a = _circular_median(Qi[:, j])
-        spread = float(np.median(np.abs(_wrap(Qi[:, j] - a))))
-        if math.degrees(spread) <= cfg.constant_tol_deg:
-            summary = f"joint {names[j]} is stuck at {math.degrees(a):.1f} deg"
+        if pri[j]:  # a slide: positions in metres, neither wrapped nor circular
+            a = float(np.median(Qi[:, j]))
+            spread = float(np.median(np.abs(Qi[:, j] - a)))
+            stuck = spread <= cfg.constant_tol_m
+            at, by = f"{a * 1e3:.1f} mm", f"{spread * 1e3:.1f} mm"
+            values = dict(position_m=a, position_spread_m=spread)
+        else:
+            a = _circular_median(Qi[:, j])
+            spread = float(np.median(np.abs(_wrap(Qi[:, j] - a))))
+            stuck = math.degrees(spread) <= cfg.constant_tol_deg
+            at, by = f"{math.degrees(a):.1f} deg", f"{math.degrees(spread):.1f} deg"
+            values = dict(angle_deg=math.degrees(a), angle_spread_deg=math.degrees(spread))
+        if stuck:
+            summary = f"joint {names[j]} is stuck at {at}"
             kind = "stuck"
         else:
-            summary = (f"joint {names[j]} does not follow its commands (inferred angles vary by "
-                       f"{math.degrees(spread):.1f} deg around {math.degrees(a):.1f} deg)")
+            what = "positions" if pri[j] else "angles"
+            summary = f"joint {names[j]} does not follow its commands (inferred {what} vary by {by} around {at})"
             kind = "joint_fault"
-        return Diagnosis(kind=kind, summary=summary, joint=names[j], joint_index=j, angle_deg=math.degrees(a),
-                         angle_spread_deg=math.degrees(spread), seconds=time.perf_counter() - t0, **common)
+        return Diagnosis(kind=kind, summary=summary, joint=names[j], joint_index=j, seconds=time.perf_counter() - t0,
+                         **values, **common)
     # every joint follows its commands: the body itself changed
     u = max(cfg.unexplained_m, 2.0 * cal.point_p99_m)
     locs = [localize(model, obs.points_m[i], Qi[i], u, cfg, seed=i) for i in range(len(obs))]

@@ -29,7 +29,6 @@ their data can move together (:func:`read_adapt` gives them back as paths of thi
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, replace
@@ -38,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._io import atomic_write_json
+from .._io import atomic_write_json, read_json_object
 from ..data import Dataset
 from ..data.format import make_split
 from ..errors import SelfModelError
@@ -312,13 +311,7 @@ def read_adapt(run_dir: str | Path) -> dict:
     as absolute paths taken from where ``run_dir`` is now (absolute ones, of older files, as
     they are)."""
     folder = RunFolder(run_dir)
-    p = folder.adapt
-    try:
-        rec = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise SelfModelError(f"cannot read {p}: {e}") from None
-    if not isinstance(rec, dict):
-        raise SelfModelError(f"{p} is malformed: expected a JSON object")
+    rec = read_json_object(folder.adapt)
     for k in ADAPT_PATH_FIELDS:
         if isinstance(rec.get(k), str) and rec[k]:
             rec[k] = str(folder.resolve_path(rec[k]))

@@ -9,7 +9,8 @@ they hold.
 Array conventions of the public methods:
 
 * ``points_world_m``: ``(N, 3)`` points shared by every pose, or ``(B, N, 3)`` points per pose.
-* ``joints_rad``: ``(dof,)`` one pose, or ``(B, dof)`` a batch of poses.
+* ``joints_rad``: ``(dof,)`` one pose, or ``(B, dof)`` a batch of poses: radians, and metres for
+  a prismatic joint (:attr:`SelfModel.joint_kinds` says which).
 * The result of :meth:`SelfModel.sdf` is ``(B, N)``, or ``(N,)`` when the points are 2-D and
   the joints 1-D. ``(B, N, 3)`` points with ``(dof,)`` joints evaluate every point set at that
   one pose and give ``(B, N)``.
@@ -50,6 +51,7 @@ class SelfModel(abc.ABC):
 
     def __init__(self) -> None:
         self._device = torch.device("cpu")
+        self._joint_kinds: tuple[str, ...] | None = None
 
     # ----- what a subclass provides ---------------------------------------------------------
     @property
@@ -165,6 +167,35 @@ class SelfModel(abc.ABC):
             raise SelfModelError("margin must be finite")
         d = self.sdf(points_world_m, joints_rad)
         return d <= margin
+
+    @property
+    def joint_kinds(self) -> tuple[str, ...]:
+        """'revolute' or 'prismatic' for each joint (:attr:`joint_names` order): whether its value
+        is an angle (radians) or a length (metres). A property of the robot's joints, not of the
+        model's belief: the type its robot's URDF declares (a continuous joint turns); for a model
+        of no named robot, the types of its :meth:`structure`; without either, all revolute."""
+        if self._joint_kinds is None:
+            self._joint_kinds = self._read_joint_kinds()
+        return self._joint_kinds
+
+    def _read_joint_kinds(self) -> tuple[str, ...]:
+        import xml.etree.ElementTree as ET
+
+        try:
+            spec = self.robot_spec
+        except SelfModelError:
+            spec = None
+        if spec is not None:
+            try:
+                declared = {j.get("name"): j.get("type") for j in ET.parse(spec.urdf_path).getroot().iter("joint")}
+            except (OSError, ET.ParseError):
+                declared = {}
+            if all(n in declared for n in self.joint_names):
+                return tuple("prismatic" if declared[n] == "prismatic" else "revolute" for n in self.joint_names)
+        try:
+            return tuple(j.kind for j in self.structure().joints)
+        except SelfModelError:
+            return ("revolute",) * self.dof
 
     def structure(self) -> KinematicStructure:
         """The model's kinematic tree (parent, type, axis and point of every joint; see

@@ -9,7 +9,13 @@ with the same network (K + head) trained from random init on the same poses (0.5
 * ``fast`` preset: its kinematic features are the poses of its learned rigid parts (12 numbers
   a part, :meth:`FastSDFNet.kinematic_features`), for which a sine layer of w0 = 30 is the wrong
   tool; the closest equivalent head is ``Linear(12 K, 64) -> SiLU -> Linear(64, 3)``. Its
-  scratch baseline is the fast model's pose network (:class:`PoseMLP` / chain) + that head.
+  scratch baseline is the fast model's pose network (:class:`PoseMLP` / chain) + that head; a
+  chain keeps the run's tree (which joint carries which, which slide: found from the data
+  before training, not learned by gradient) and starts its axes and points at random.
+
+The end effector is the robot's ``ee_link`` (with its offset; :class:`~selfmodel.robots.RobotSpec`),
+on a branched robot the tip of one branch: the A1's is its right front toe, which only that
+leg's three joints move (the other legs' parts still count for touch-EE's body term).
 
 Targets and outputs are in network units (``Normalizer.points_to_net``); predictions come back
 in world metres. The EE point of each pose is the dataset's ``ee_m`` (ground truth of the
@@ -175,6 +181,10 @@ def train_ee_head(run_dir, scratch: bool = False, cfg: EEHeadConfig = EEHeadConf
             n_features = feats["train"].shape[1]
         else:
             net = build_model(preset, norm, rec.model_config, seed=cfg.seed).to(dev)
+            if preset == "fast" and net.cfg.kinematics == "chain":  # the run's tree, random joints
+                tree = LearnedSelfModel.load(run.path, record=rec).structure().joints
+                net.chain.set_tree([j.parent for j in tree], [j.kind == "prismatic" for j in tree],
+                                   [j.observed for j in tree])
             kin = net.kinematic_features
             with torch.no_grad():
                 n_features = kin(q_net["train"][:1]).shape[1]

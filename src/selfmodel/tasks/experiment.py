@@ -53,12 +53,24 @@ PAPER = {
 
 class Subject:
     """A self-model under test with what the tasks need: its EE predictor(s), a label, and the
-    true robot the tasks are drawn on and scored against (default: the model's own robot)."""
+    true robot the tasks are drawn on and scored against (default: the model's own robot), with
+    its :class:`~selfmodel.tasks.scoring.GroundTruth` (default: built from the robot)."""
 
     def __init__(self, model: SelfModel, label: str, ee: EEPredictor | None, ee_scratch: EEPredictor | None = None,
-                 train_ee_m: np.ndarray | None = None, robot: Robot | None = None) -> None:
+                 train_ee_m: np.ndarray | None = None, robot: Robot | None = None,
+                 ground_truth: GroundTruth | None = None) -> None:
         self.model, self.label, self.ee, self.ee_scratch, self.train_ee_m = model, label, ee, ee_scratch, train_ee_m
         self.robot = robot if robot is not None else load_robot(model.robot_spec)
+        if ground_truth is not None and ground_truth.robot is not self.robot:
+            raise SelfModelError("the subject's ground truth is of another robot than the one its tasks are drawn on")
+        self._ground_truth = ground_truth
+
+    @property
+    def ground_truth(self) -> GroundTruth:
+        """What the tasks are drawn and scored with (built on first use)."""
+        if self._ground_truth is None:
+            self._ground_truth = GroundTruth(self.robot)
+        return self._ground_truth
 
 
 def oracle_subject(robot_name: str = "wx200", device: str = "cpu") -> Subject:
@@ -114,8 +126,8 @@ def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchO
                   progress: bool = False) -> dict:
     """Touch-any on ``n`` seeded problems; ``progress``: a bar on stderr."""
     robot = subject.robot
-    gt = GroundTruth(robot)
-    tasks = make_tasks(robot, n, seed, "any")
+    gt = subject.ground_truth
+    tasks = make_tasks(robot, n, seed, "any", ground_truth=gt)
 
     def score(q, t):
         return float(abs(gt.sphere_distance(q, t.center_m, t.radius_m)[0]))
@@ -143,8 +155,8 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
     if subject.ee is None:
         raise SelfModelError("touch-ee needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
     robot = subject.robot
-    gt = GroundTruth(robot)
-    tasks = make_tasks(robot, n, seed, "ee")
+    gt = subject.ground_truth
+    tasks = make_tasks(robot, n, seed, "ee", ground_truth=gt)
 
     def score(q, t):
         return float(gt.ee_sphere_distance(q, t.center_m, t.radius_m)[0])
@@ -188,9 +200,9 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
     if subject.ee is None:
         raise SelfModelError("avoid needs the run's EE head: train it with `selfmodel ee-head --run RUN`")
     robot = subject.robot
-    gt = GroundTruth(robot)
+    gt = subject.ground_truth
     box = obstacle or paper_obstacle(robot)
-    tasks = make_tasks(robot, n, seed, "avoid", obstacle=box)
+    tasks = make_tasks(robot, n, seed, "avoid", obstacle=box, ground_truth=gt)
     pts = box_surface_points(box, spacing_m, interior_m)
     q_home = home_pose(robot.q_lower_rad, robot.q_upper_rad)
     if gt.box_distance(q_home, box)[0] <= 0:

@@ -64,7 +64,9 @@ class CollisionChecker:
             obstacle's point spacing and the travel between checked states.
         tau: the sum rule's threshold (sum of SDF over the points, metres); None calibrates it.
         limits: joint limits (default the model's).
-        resolution_rad: largest joint step between the states checked along an edge.
+        resolution_rad: largest joint step between the states checked along an edge (radians;
+            metres for a prismatic joint: a step of either moves a point of a metre-long arm
+            by about as much, which the margin covers).
         max_states_per_call: states evaluated per model call at most (bigger batches are split).
         calibration_samples, seed: the sum rule's calibration.
     """

@@ -15,8 +15,15 @@ it comes within 2 cm of the obstacle or ``q_src`` comes within ``clearance`` of 
 The generator uses the true geometry: it is the environment, not the planner.
 
 The obstacle of the avoid task is the paper's: a 20 cm cube whose bottom face is 40 cm above
-the base (floor z = 0), centred over the base; for other robots both lengths are scaled by
-the height of the robot's scene bounds over the WidowX 200's (0.84 m).
+the floor (z = 0), centred over the base; for other robots both lengths are scaled by the
+height of the robot's scene bounds over the WidowX 200's (0.84 m). Where that cube would hold
+part of the robot at the home pose (an arm that stands upright at q = 0, such as the kuka or
+the panda; the A1's trunk, held at 55 cm), it is slid horizontally towards the end effector
+(along the floor projection of the end-effector point at the home pose, seen from the base;
++x when that point is over the base), in 1 cm steps, the least distance that leaves
+:data:`OBSTACLE_CLEARANCE_M` (scaled) between it and the true body at the home pose: beside the
+upright arm on its hand's side, in front of the A1's trunk by its right front foot (its end
+effector). The wx200's cube stays where the paper put it.
 """
 
 from __future__ import annotations
@@ -35,6 +42,10 @@ SPHERE_RADIUS_M = 0.02
 
 #: Height of the WidowX 200's scene bounds (the reference for scaling the obstacle), metres.
 WX200_HEIGHT_M = 0.84
+
+#: Least distance between the obstacle and the true body at the home pose, metres (scaled
+#: like the obstacle; the wx200's cube, as the paper placed it, clears it by 6.7 cm).
+OBSTACLE_CLEARANCE_M = 0.04
 
 
 @dataclass(frozen=True)
@@ -55,11 +66,28 @@ class SphereTask:
 
 
 def paper_obstacle(robot: Robot) -> Box:
-    """The paper's obstacle (see the module docstring), scaled for robots other than wx200."""
+    """The paper's obstacle (see the module docstring), scaled for robots other than wx200 and
+    slid off the body where it would overlap the robot at the home pose (measured in the
+    robot's PyBullet client, which the trial boxes leave as it was)."""
     lo, hi = robot.scene_bounds()
     s = 1.0 if robot.name == "wx200" else float(hi[2] - lo[2]) / WX200_HEIGHT_M
     edge, bottom = 0.20 * s, 0.40 * s
-    return Box(center_m=(0.0, 0.0, bottom + edge / 2), size_m=(edge, edge, edge))
+    size = (edge, edge, edge)
+    z = bottom + edge / 2
+    q_home = home_pose(robot.q_lower_rad, robot.q_upper_rad)
+    clear = OBSTACLE_CLEARANCE_M * s
+    toward = (robot.ee_position(q_home) - np.asarray(robot.spec.base_position_m, float))[:2]
+    toward = toward / np.linalg.norm(toward) if np.linalg.norm(toward) > 0.01 else np.array([1.0, 0.0])
+    gt = GroundTruth(robot)  # its box distances only (no oracle is built)
+    for d in np.arange(0.0, float(np.max(hi[:2] - lo[:2])), 0.01):
+        c = np.array([toward[0] * d, toward[1] * d, z])
+        box = Box(center_m=tuple(round(float(x), 3) + 0.0 for x in c), size_m=size)  # mm; no -0.0
+        if np.any(box.lower[:2] < lo[:2] - 1e-9) or np.any(box.upper[:2] > hi[:2] + 1e-9):
+            break
+        if gt.box_distance(q_home, box)[0] >= clear:
+            return box
+    raise SelfModelError(f"the paper's obstacle ({edge * 100:.0f} cm cube, {bottom * 100:.0f} cm above the floor) "
+                         f"finds no place within the scene bounds of {robot.name} clear of its home pose: give an obstacle")
 
 
 def _sphere_inside(center: np.ndarray, r: float, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -81,18 +109,20 @@ def make_tasks(
     obstacle: Box | None = None,
     clearance_m: float = 0.04,
     max_draws: int | None = None,
+    ground_truth: GroundTruth | None = None,
 ) -> list[SphereTask]:
     """``n`` seeded sphere tasks for ``kind`` 'any' (touch with any part), 'ee' (touch with the
     end effector) or 'avoid' (touch with the end effector, ``obstacle`` in the way: default the
-    paper's). The same (robot, n, seed, kind) always gives the same tasks."""
+    paper's). The same (robot, n, seed, kind) always gives the same tasks. ``ground_truth``:
+    the robot's :class:`~selfmodel.tasks.scoring.GroundTruth`, when already built."""
     if kind not in ("any", "ee", "avoid"):
         raise SelfModelError(f"unknown task kind {kind!r}; kinds: any, ee, avoid")
     if n < 1:
         raise SelfModelError(f"the number of tasks must be >= 1; got {n}")
     r = check_radius(radius_m)
+    gt = ground_truth if ground_truth is not None else GroundTruth(robot)
     if kind == "avoid" and obstacle is None:
         obstacle = paper_obstacle(robot)
-    gt = GroundTruth(robot)
     lo, hi = robot.scene_bounds()
     q_home = home_pose(robot.q_lower_rad, robot.q_upper_rad)
     moving = [l for l in range(robot.num_links) if l not in robot.static_links]
@@ -135,5 +165,5 @@ def make_tasks(
     return tasks
 
 
-__all__ = ["SPHERE_RADIUS_M", "WX200_HEIGHT_M", "Box", "SphereTask", "box_surface_points", "check_center", "check_radius",
+__all__ = ["OBSTACLE_CLEARANCE_M", "SPHERE_RADIUS_M", "WX200_HEIGHT_M", "Box", "SphereTask", "box_surface_points", "check_center", "check_radius",
            "home_pose", "make_tasks", "paper_obstacle", "sphere_surface_points"]

@@ -229,7 +229,7 @@ def touch(
                 else:  # the few best that are close enough, if (need of) them pass the test
                     close = torch.nonzero(best_pred.abs() < o.early_stop_m).flatten()
                     close = close[torch.argsort(best_key[close])][: max(8, 2 * need)].cpu().numpy()
-                    if len(close) >= need and int(np.asarray(feasible(best_q.cpu().double().numpy()[close])).sum()) >= need:
+                    if len(close) >= need and int(np.asarray(feasible(np.clip(best_q.cpu().double().numpy()[close], lo, hi))).sum()) >= need:
                         break
         for g in opt.param_groups:
             g["lr"] = o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations)))
@@ -239,7 +239,9 @@ def touch(
         with torch.no_grad():
             q.copy_(torch.maximum(torch.minimum(q, hi_t), lo_t))
     q, L, pred = best_q, best_L, best_pred
-    q_np = q.detach().cpu().double().numpy()
+    # in float64 within the limits: a float32 model's clamp can round past a limit (by 1e-8),
+    # and a goal a hair outside its box is no goal for the planner
+    q_np = np.clip(q.detach().cpu().double().numpy(), lo, hi)
     L_np = L.detach().cpu().double().numpy()
     pred_np = pred.detach().cpu().double().numpy()
     if not np.all(np.isfinite(L_np)):

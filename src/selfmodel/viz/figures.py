@@ -437,6 +437,8 @@ class DamageCase:
     threshold_m: float | None = None
     """The detection threshold."""
     joint_names: tuple[str, ...] = ()
+    joint_units: tuple[str, ...] = ()
+    """'deg' per joint, 'mm' for a prismatic one (how the two arrays below give it)."""
     commanded_deg: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     inferred_deg: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     """(B, dof) (empty when identification did not run)."""
@@ -460,6 +462,7 @@ def _diagnosed(case: DamageCase, diag: dict, path: Path) -> None:
     case.reference_m = np.asarray(field_of(det, path, "reference_m"), float)
     case.threshold_m = float(field_of(det, path, "threshold_m"))
     case.joint_names = tuple(field_of(diag, path, "joint_names"))
+    case.joint_units = tuple(diag.get("joint_units") or ("deg",) * len(case.joint_names))
     case.commanded_deg = np.asarray(field_of(diag, path, "commanded_deg"), float).reshape(-1, len(case.joint_names))
     inferred = field_of(diag, path, "inferred_deg")
     case.inferred_deg = np.asarray(inferred, float).reshape(-1, len(case.joint_names)) if inferred else np.zeros((0, 0))
@@ -554,8 +557,9 @@ def _angles_figure(cases: list[DamageCase], out: Path) -> Path:
                     for k, c in enumerate(cases)]
     handles.append(Line2D([], [], color="#999", ls="--", label="inferred = commanded"))
     ax.legend(handles=handles, frameon=False, fontsize=7)
-    ax.set_xlabel("commanded angle (deg)")
-    ax.set_ylabel("inferred angle (deg)")
+    slides = any(u == "mm" for c in cases for u in c.joint_units)
+    ax.set_xlabel("commanded angle (deg" + ("; a prismatic joint's position, mm)" if slides else ")"))
+    ax.set_ylabel("inferred angle (deg" + ("; position, mm)" if slides else ")"))
     ax.set_title("Identification: inferred vs commanded joint angles" + (f"\n{cases[0].label}" if len(cases) == 1 else ""),
                  fontsize=10)
     _style(ax)

@@ -3,7 +3,8 @@
 A viser server, on 127.0.0.1 unless another host is asked for explicitly
 (``allow_remote=True``, the CLI's ``--host``). Open the printed URL in a browser:
 
-* one slider per joint; the **belief mesh** (orange) follows the sliders: each change is
+* one slider per joint (radians; metres for a prismatic joint, named with "(m)", in steps of
+  1/100 of its range); the **belief mesh** (orange) follows the sliders: each change is
   meshed coarse to fine (:meth:`selfmodel.query.SelfModel.mesh`), first at
   ``preview_resolution`` (about a second on 2 CPU cores), then, if the sliders rest, at
   ``resolution``; the panel shows how long each took;
@@ -192,10 +193,13 @@ class SelfModelViewer:
         s.gui.main_panel.dock_right()
         gui = self.gui
         gui["status"] = s.gui.add_markdown("starting...")
-        with s.gui.add_folder("Joints (rad)"):
+        kinds = self.model.joint_kinds
+        with s.gui.add_folder("Joints (rad; m for prismatic)" if "prismatic" in kinds else "Joints (rad)"):
             sliders = []
-            for name, lo, hi, v in zip(self.model.joint_names, self.q_lower, self.q_upper, self.q):
-                h = s.gui.add_slider(name, min=float(lo), max=float(hi), step=0.01, initial_value=float(v))
+            for name, kind, lo, hi, v in zip(self.model.joint_names, kinds, self.q_lower, self.q_upper, self.q):
+                label = f"{name} (m)" if kind == "prismatic" else name
+                step = min(0.01, float(hi - lo) / 100.0)  # a finger's 4 cm in 0.4 mm steps
+                h = s.gui.add_slider(label, min=float(lo), max=float(hi), step=step, initial_value=float(v))
                 h.on_update(lambda _e: self._on_slider())
                 sliders.append(h)
             gui["sliders"] = sliders
