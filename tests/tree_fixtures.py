@@ -34,6 +34,15 @@ from selfmodel.robots import load_robot
 GRID_M = 0.02
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Each test on one torch thread (import it into the test module: it applies to every test there)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def grid_cache(pytestconfig) -> Path:
     """Where the oracles' grids are kept: pytest's cache folder (built on the first run, then

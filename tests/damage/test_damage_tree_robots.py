@@ -7,23 +7,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from selfmodel.damage import IdentifyConfig, Observations, SearchConfig, calibrate, detect, diagnose, identify
 from selfmodel.robots.damage import Damage
-from tree_fixtures import grid_cache, tree_dataset, tree_robot, tree_root  # noqa: F401 (fixtures)
+from tree_fixtures import grid_cache, one_thread, tree_dataset, tree_robot, tree_root  # noqa: F401 (fixtures)
 
 #: A smaller search than the default (the oracle is exact: it needs few candidates).
 SEARCH = IdentifyConfig(search=SearchConfig(sweep=24, uniform=64, per_round=64, rounds=4))
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -16,17 +16,9 @@ from selfmodel.tasks import (CollisionChecker, EEPredictor, TouchOptions, box_su
 from selfmodel.tasks.geometry import Box, home_pose
 from selfmodel.tasks.problems import OBSTACLE_CLEARANCE_M, WX200_HEIGHT_M
 from selfmodel.tasks.scoring import GroundTruth
-from tree_fixtures import grid_cache, tree_robot, tree_root  # noqa: F401 (fixtures)
+from tree_fixtures import grid_cache, one_thread, tree_robot, tree_root  # noqa: F401 (fixtures)
 
 ROBOTS = ("panda_hand", "a1")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(params=ROBOTS)

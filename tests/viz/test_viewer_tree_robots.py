@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 pytest.importorskip("viser")
 
@@ -17,15 +16,7 @@ from selfmodel.tasks import EEPredictor, make_tasks  # noqa: E402
 from selfmodel.tasks.scoring import GroundTruth  # noqa: E402
 from selfmodel.viz.viewer import SelfModelViewer  # noqa: E402
 from test_viewer import _count_additions  # noqa: E402
-from tree_fixtures import grid_cache, tree_robot, tree_root, tree_run  # noqa: E402, F401 (fixtures)
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from tree_fixtures import grid_cache, one_thread, tree_robot, tree_root, tree_run  # noqa: E402, F401 (fixtures)
 
 
 def test_a1_legs_follow_the_sliders_and_its_toe_touches(grid_cache):  # noqa: F811
