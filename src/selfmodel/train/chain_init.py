@@ -211,13 +211,6 @@ class _Voxels:
         _, inv, c = np.unique(self.keys(P), return_inverse=True, return_counts=True)
         return c[inv]
 
-    def static_keys(self, P: np.ndarray, pose: np.ndarray, min_poses: float) -> np.ndarray:
-        """Voxel keys occupied in at least ``min_poses`` poses."""
-        k = self.keys(P)
-        pairs = np.unique(np.stack([k, pose], 1), axis=0)
-        vk, count = np.unique(pairs[:, 0], return_counts=True)
-        return vk[count >= min_poses]
-
 
 class _LineSearch:
     """Coarse-to-fine search of a joint's axis (a line to turn about, or a direction to slide
@@ -384,10 +377,11 @@ class _Estimator:
         cfg, vox = self.cfg, self.vox
         Rs, ts, Rc, tc = self.frames[f]
         Xf = _apply(Rs, ts, self.X)
-        occ = vox.occupancy(Xf[ok], self.pose_s[ok])
-        level = float(np.percentile(occ, 95)) if len(occ) else 0.0
-        pairs = np.unique(np.stack([vox.keys(Xf[ok]), self.pose_s[ok]], 1), axis=0)  # (voxel, pose) once
+        k_ok = vox.keys(Xf[ok])
+        pairs = np.unique(np.stack([k_ok, self.pose_s[ok]], 1), axis=0)  # (voxel, pose) once
         vk, count = np.unique(pairs[:, 0], return_counts=True)
+        occ = count[np.searchsorted(vk, k_ok)]  # per point: in how many poses its voxel is occupied
+        level = float(np.percentile(occ, 95)) if len(occ) else 0.0
         static = count >= max(cfg.static_fraction * len(self.X), cfg.static_min_poses, cfg.static_relative * level)
         keys = vk[static & ~self._moved_by_others(pairs, vk, count)]
         st = ok & np.isin(vox.keys(Xf), keys)
@@ -535,11 +529,15 @@ class _Estimator:
                 best = cand
         a, p = best[0], best[1]
         # refine on the points the undo makes more concentrated (not the ones an earlier frame explains better)
-        ratio = cfg.moved_gain if prismatic else 1.0
-        gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
+        floor = (cfg.moved_gain if prismatic else 1.0) * vox.occupancy(P_all, pid)
+
+        def moves(a, p):  # the points the undo makes more crowded (enough more, for a slide)
+            return vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > floor
+
+        gain = moves(a, p)
         if gain.sum() >= 200:
             a, p, _ = _LineSearch(vox, P_all[gain], q_all[gain], cfg, prismatic).refine(a, p, cfg.refine_rounds, first=False)
-            gain = vox.occupancy(_undo_points(P_all, prismatic, a, p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
+            gain = moves(a, p)
         if prismatic and gain.any():
             p = P_all[gain].mean(0)
         self.parents[j], self.prismatic[j] = f, prismatic
@@ -554,7 +552,7 @@ class _Estimator:
         if prismatic and self._slide_direction(j, f):
             # the part explained again with the finer direction (the rough one left part of it smeared)
             self.mask, self.mask_c = saved
-            gain = vox.occupancy(_undo_points(P_all, True, self.axes[j], p, q_all), pid) > ratio * vox.occupancy(P_all, pid)
+            gain = moves(self.axes[j], p)
             moved[:] = False
             moved.reshape(-1)[idx[gain]] = True
             n = self.explain(j, moved)
