@@ -57,6 +57,7 @@ class GroundTruth:
         self._oracle = oracle
         self._pb, _ = import_pybullet()
         self._surface: list[_SurfacePoints] | None = None
+        self._shapes: dict[tuple, int] = {}  # probe shapes by geometry and size, made once
 
     @property
     def oracle(self) -> OracleSelfModel:
@@ -104,15 +105,17 @@ class GroundTruth:
     @contextlib.contextmanager
     def _placed(self, geometry: int, center_m, **size):
         """A static body of one PyBullet collision shape at ``center_m`` in the robot's client,
-        for the duration of the block (then removed with its shape)."""
+        for the duration of the block (then removed). The shape itself is kept for the next probe
+        of that size: PyBullet refuses to remove a shape a removed body used, with a warning."""
         pb, cid = self._pb, self.robot.client_id
-        shape = pb.createCollisionShape(geometry, physicsClientId=cid, **size)
-        body = pb.createMultiBody(0, shape, -1, [float(x) for x in center_m], physicsClientId=cid)
+        key = (geometry, *sorted((k, tuple(np.atleast_1d(v).tolist())) for k, v in size.items()))
+        if key not in self._shapes:
+            self._shapes[key] = pb.createCollisionShape(geometry, physicsClientId=cid, **size)
+        body = pb.createMultiBody(0, self._shapes[key], -1, [float(x) for x in center_m], physicsClientId=cid)
         try:
             yield body
         finally:
             pb.removeBody(body, physicsClientId=cid)
-            pb.removeCollisionShape(shape, physicsClientId=cid)
 
     def _box(self, box: Box):
         return self._placed(self._pb.GEOM_BOX, box.center_m, halfExtents=[s / 2 for s in box.size_m])
