@@ -106,7 +106,8 @@ class Collect:
     quiet: bool = False
     """No progress bar."""
     damage: str = "intact"
-    """Observe the robot after a damage: 'intact', 'stuck:JOINT:DEG' (a broken motor, e.g. stuck:elbow:90) or
+    """Observe the robot after a damage: 'intact', 'stuck:JOINT:VALUE' (a broken motor: degrees, e.g. stuck:elbow:90;
+    a prismatic joint in metres with the unit, e.g. stuck:finger:0.02m) or
     'stick:LENGTH_M:RADIUS_M[:DX,DY,DZ]' (a stick on the end effector, e.g. stick:0.15:0.01). The joints recorded are
     the commanded ones; the scene bounds stay the intact robot's."""
     ray: str | None = None

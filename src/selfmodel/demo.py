@@ -62,7 +62,7 @@ class DemoConfig:
     tasks: int = 10
     """Planning tasks of each kind (the benchmark runs 100)."""
     damage: str = "stuck:elbow:90"
-    """The damage case to diagnose ('stuck:JOINT:DEG' or 'stick:LENGTH_M:RADIUS_M')."""
+    """The damage case to diagnose ('stuck:JOINT:VALUE', degrees or e.g. 0.02m for a prismatic joint, or 'stick:LENGTH_M:RADIUS_M')."""
     recover: bool = True
     """Recover from the damage: continue training on 50 new observations (about 1.5 min; off in --quick)."""
     quick: bool = False

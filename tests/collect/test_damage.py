@@ -29,6 +29,44 @@ def test_parse_and_records():
             Damage.parse(bad)
 
 
+def test_a_stuck_value_in_the_joints_own_units():
+    """Degrees (the default, or with deg / rad) for a revolute joint; metres, written with the
+    unit (m / mm), for a prismatic one; records and descriptions keep the unit."""
+    assert Damage.parse("stuck:elbow:90deg").angle_deg == 90.0
+    assert Damage.parse("stuck:elbow:1.5rad").angle_deg == pytest.approx(np.degrees(1.5))
+    f = Damage.parse("stuck:finger:0.02m")
+    assert (f.angle_deg, f.position_m, f.joint_value) == (None, 0.02, 0.02)
+    assert Damage.parse("stuck:finger:20mm").position_m == pytest.approx(0.02)
+    assert f.describe().endswith("20.0 mm")
+    assert Damage.from_dict(json.loads(json.dumps(f.to_dict()))) == f
+    assert Damage.parse("stuck:elbow:90").joint_value == pytest.approx(np.pi / 2)
+    for bad in ("stuck:elbow:90km", "stuck:elbow:m", "stuck:elbow:1e400m"):
+        with pytest.raises(SelfModelError):
+            Damage.parse(bad)
+
+
+def test_a_prismatic_joint_is_stuck_in_metres(tmp_path):
+    """The panda hand's finger (prismatic): a position in metres within its limits takes
+    effect as metres; an angle is refused with the reason, as a position is on a revolute joint."""
+    from selfmodel.robots import load_robot
+
+    robot = load_robot("panda_hand")
+    try:
+        j = robot.joint_names.index("panda_finger_joint1")
+        d = damaged_robot(robot, "stuck:panda_finger_joint1:0.03m")
+        q = robot.sample_valid(2, np.random.default_rng(0))
+        qa = d.actual_joints(q)
+        assert np.allclose(qa[:, j], 0.03) and np.allclose(np.delete(qa, j, 1), np.delete(q, j, 1))
+        with pytest.raises(SelfModelError, match="prismatic: give the position"):
+            Damage.parse("stuck:panda_finger_joint1:2").resolved(robot)
+        with pytest.raises(SelfModelError, match="outside the limits.*m$"):
+            Damage.parse("stuck:panda_finger_joint1:0.5m").resolved(robot)
+        with pytest.raises(SelfModelError, match="revolute: give the angle"):
+            Damage.parse("stuck:panda_joint4:0.01m").resolved(robot)
+    finally:
+        robot.close()
+
+
 def test_resolved_against_the_robot(wx200):
     assert Damage.parse("stuck:2:90").resolved(wx200).joint == "elbow"
     with pytest.raises(SelfModelError, match="outside the limits"):

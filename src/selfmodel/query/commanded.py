@@ -58,7 +58,7 @@ class CommandedSelfModel(SelfModel):
         if self._j is None:
             return q
         q = q.clone()
-        q[:, self._j] = self.damage.angle_rad
+        q[:, self._j] = self.damage.joint_value
         return q
 
     def _sdf(self, p_world: torch.Tensor, q: torch.Tensor) -> torch.Tensor:

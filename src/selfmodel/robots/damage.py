@@ -5,8 +5,8 @@ A :class:`Damage` says what happened; :func:`damaged_robot` builds the physical 
 it (:class:`DamagedRobot`). Observing that robot is :class:`selfmodel.collect.damage.DamagedSimulator`;
 its exact SDF as a function of the commanded joints is :func:`selfmodel.query.commanded.damaged_oracle`.
 
-- **stuck**: the joint stays at ``angle_deg`` whatever is commanded. The body is the intact
-  robot at the actual angles.
+- **stuck**: the joint stays at ``angle_deg`` (a revolute joint) or ``position_m`` (a prismatic
+  one) whatever is commanded. The body is the intact robot at the actual joint values.
 - **stick**: a cylinder of ``length_m`` and ``radius_m`` starts at the end-effector point and
   runs along ``direction`` (a vector in the end-effector link's frame). It is a new link
   (``damage_stick``, visual and collision geometry) on a fixed joint to the end-effector link,
@@ -28,7 +28,7 @@ import math
 import os
 import re
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -46,8 +46,10 @@ STICK_JOINT = "damage_stick_joint"
 class Damage:
     """What happened to the robot.
 
-    Text form (``--damage``): ``intact``; ``stuck:JOINT:DEG`` (JOINT a name or 0-based
-    index, DEG degrees within the joint's limits), e.g. ``stuck:elbow:90``;
+    Text form (``--damage``): ``intact``; ``stuck:JOINT:VALUE`` (JOINT a name or 0-based
+    index; VALUE within the joint's limits: degrees for a revolute joint, e.g. ``stuck:elbow:90``,
+    also ``90deg`` or ``1.57rad``; metres for a prismatic one, written with its unit, e.g.
+    ``stuck:finger:0.02m`` or ``20mm``);
     ``stick:LENGTH_M:RADIUS_M[:DX,DY,DZ]``, e.g. ``stick:0.15:0.01`` or
     ``stick:0.15:0.01:0,0,1`` (direction in the end-effector link frame, default +x).
     """
@@ -57,7 +59,9 @@ class Damage:
     joint: str | int | None = None
     """stuck: the joint's name or index in the active joints."""
     angle_deg: float | None = None
-    """stuck: the angle the joint stays at, degrees."""
+    """stuck, a revolute joint: the angle the joint stays at, degrees."""
+    position_m: float | None = None
+    """stuck, a prismatic joint: the position the joint stays at, metres."""
     length_m: float = 0.15
     """stick: length, metres."""
     radius_m: float = 0.01
@@ -71,8 +75,11 @@ class Damage:
         return cls()
 
     @classmethod
-    def stuck(cls, joint: str | int, angle_deg: float) -> "Damage":
-        return cls(kind="stuck", joint=joint, angle_deg=float(angle_deg)).checked()
+    def stuck(cls, joint: str | int, angle_deg: float | None = None, *, position_m: float | None = None) -> "Damage":
+        """A broken motor: a revolute joint stuck at ``angle_deg`` or a prismatic one at
+        ``position_m`` (exactly one of them)."""
+        return cls(kind="stuck", joint=joint, angle_deg=None if angle_deg is None else float(angle_deg),
+                   position_m=None if position_m is None else float(position_m)).checked()
 
     @classmethod
     def stick(cls, length_m: float = 0.15, radius_m: float = 0.01, direction=(1.0, 0.0, 0.0)) -> "Damage":
@@ -85,7 +92,8 @@ class Damage:
         t = str(text).strip()
         parts = t.split(":")
         kind = parts[0].lower()
-        usage = "use intact, stuck:JOINT:DEG (e.g. stuck:elbow:90) or stick:LENGTH_M:RADIUS_M[:DX,DY,DZ] (e.g. stick:0.15:0.01)"
+        usage = ("use intact, stuck:JOINT:VALUE (degrees, e.g. stuck:elbow:90; a prismatic joint in metres with "
+                 "the unit, e.g. stuck:finger:0.02m) or stick:LENGTH_M:RADIUS_M[:DX,DY,DZ] (e.g. stick:0.15:0.01)")
         if kind == "intact" and len(parts) == 1:
             return cls()
         try:
@@ -95,7 +103,14 @@ class Damage:
                     j = int(j)
                 if not j and j != 0:
                     raise ValueError
-                return cls.stuck(j, float(parts[2]))
+                v = parts[2].strip().lower()
+                m = re.fullmatch(r"([-+0-9.eE]+)\s*(deg|rad|mm|m)?", v)
+                if m is None:
+                    raise ValueError
+                x, unit = float(m.group(1)), m.group(2) or "deg"
+                if unit in ("m", "mm"):
+                    return cls.stuck(j, position_m=x / 1000.0 if unit == "mm" else x)
+                return cls.stuck(j, math.degrees(x) if unit == "rad" else x)
             if kind == "stick" and len(parts) in (3, 4):
                 d = (1.0, 0.0, 0.0)
                 if len(parts) == 4:
@@ -112,10 +127,10 @@ class Damage:
         if self.kind not in ("intact", "stuck", "stick"):
             raise SelfModelError(f"unknown damage kind {self.kind!r}; kinds: intact, stuck, stick")
         if self.kind == "stuck":
-            if self.joint is None or self.angle_deg is None:
-                raise SelfModelError("a stuck joint needs a joint and an angle")
-            if not math.isfinite(float(self.angle_deg)):
-                raise SelfModelError("the stuck angle must be a finite number of degrees")
+            if self.joint is None or (self.angle_deg is None) == (self.position_m is None):
+                raise SelfModelError("a stuck joint needs a joint and either an angle (deg) or a position (m)")
+            if not math.isfinite(float(self.angle_deg if self.position_m is None else self.position_m)):
+                raise SelfModelError("the stuck value must be a finite number (degrees, or metres for a prismatic joint)")
         if self.kind == "stick":
             if not (math.isfinite(self.length_m) and self.length_m > 0):
                 raise SelfModelError(f"the stick length must be positive (metres); got {self.length_m}")
@@ -143,18 +158,34 @@ class Damage:
         if self.kind != "stuck":
             return self
         j = self.joint_index(robot.joint_names)
-        a = math.radians(float(self.angle_deg))
+        name, prismatic = robot.joint_names[j], robot.joint_types[j] == "prismatic"
+        if prismatic and self.position_m is None:
+            raise SelfModelError(f"joint {name} is prismatic: give the position it is stuck at in metres, "
+                                 f"e.g. stuck:{name}:0.01m")
+        if not prismatic and self.angle_deg is None:
+            raise SelfModelError(f"joint {name} is revolute: give the angle it is stuck at in degrees, e.g. stuck:{name}:30")
+        a = self.joint_value
         lo, hi = robot.q_lower_rad[j], robot.q_upper_rad[j]
         if not lo - 1e-9 <= a <= hi + 1e-9:
+            if prismatic:
+                raise SelfModelError(f"stuck position {self.position_m:g} m is outside the limits of joint {name} "
+                                     f"[{lo:.4g}, {hi:.4g}] m")
             raise SelfModelError(
-                f"stuck angle {self.angle_deg:g} deg is outside the limits of joint {robot.joint_names[j]} "
+                f"stuck angle {self.angle_deg:g} deg is outside the limits of joint {name} "
                 f"[{math.degrees(lo):.1f}, {math.degrees(hi):.1f}] deg"
             )
-        return Damage(kind="stuck", joint=robot.joint_names[j], angle_deg=float(self.angle_deg))
+        return replace(self, joint=name)
 
     @property
     def angle_rad(self) -> float:
+        """The stuck angle in radians (NaN for a prismatic joint's damage or none)."""
         return math.radians(float(self.angle_deg)) if self.angle_deg is not None else float("nan")
+
+    @property
+    def joint_value(self) -> float:
+        """The stuck joint's value in the joint's own units: radians (revolute) or metres
+        (prismatic); NaN when nothing is stuck."""
+        return float(self.position_m) if self.position_m is not None else self.angle_rad
 
     @property
     def is_intact(self) -> bool:
@@ -165,7 +196,7 @@ class Damage:
         """The joints the body actually takes for commanded joints (..., dof)."""
         q = np.array(q_commanded, dtype=np.float64, copy=True)
         if self.kind == "stuck":
-            q[..., self.joint_index(joint_names)] = self.angle_rad
+            q[..., self.joint_index(joint_names)] = self.joint_value
         return q
 
     # ----- records ------------------------------------------------------------------------
@@ -173,6 +204,8 @@ class Damage:
         if self.kind == "intact":
             return {"kind": "intact"}
         if self.kind == "stuck":
+            if self.position_m is not None:
+                return {"kind": "stuck", "joint": self.joint, "position_m": float(self.position_m)}
             return {"kind": "stuck", "joint": self.joint, "angle_deg": float(self.angle_deg)}
         return {"kind": "stick", "length_m": float(self.length_m), "radius_m": float(self.radius_m),
                 "direction": [float(x) for x in self.direction]}
@@ -187,6 +220,8 @@ class Damage:
             if k == "intact":
                 return cls()
             if k == "stuck":
+                if "position_m" in d:
+                    return cls.stuck(d["joint"], position_m=float(d["position_m"]))
                 return cls.stuck(d["joint"], float(d["angle_deg"]))
             if k == "stick":
                 return cls.stick(float(d["length_m"]), float(d["radius_m"]), tuple(d.get("direction", (1, 0, 0))))
@@ -198,6 +233,8 @@ class Damage:
         if self.kind == "intact":
             return "intact"
         if self.kind == "stuck":
+            if self.position_m is not None:
+                return f"joint {self.joint} stuck at {1000 * float(self.position_m):.1f} mm"
             return f"joint {self.joint} stuck at {float(self.angle_deg):.1f} deg"
         d = ",".join(f"{x:g}" for x in self.direction)
         return f"stick of {self.length_m * 100:.1f} cm (radius {self.radius_m * 1000:.0f} mm, direction {d}) on the end effector"
