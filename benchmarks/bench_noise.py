@@ -6,8 +6,8 @@ Datasets of the built-in wx200 from the same seed: clean; with the D435-like sen
 dropout); and noisy with the joints read 30 ms before each depth frame while the arm moves.
 The fast preset trains on each for the same budget, two at a time on one core each; its
 belief is scored against the TRUE mesh (never the noisy cloud). Beside it: the same training
-without the visibility labels and the camera self-calibration (the targets of earlier
-versions), the nearest-neighbour baseline, and the exact oracle meshed the same way (the
+with its targets made in the cameras' nominal frame (the registration applied to the query
+points only: the previous version), the nearest-neighbour baseline, and the exact oracle meshed the same way (the
 floor of Chamfer-L1 at 256^3). The learned camera corrections are scored against the
 simulated calibration errors (mean over the cameras removed: a common error of all cameras
 cannot be told from the robot standing elsewhere).
@@ -25,7 +25,7 @@ VARIANTS = {
     # name: (dataset key, training overrides: preset_config's, a dict for a nested setting)
     "clean": ("clean", {}),
     "noisy": ("noisy", {}),
-    "noisy, earlier targets": ("noisy", {"fast": {"calibrate_cameras": False, "samples": {"free_space": False}}}),
+    "noisy, nominal-frame targets": ("noisy", {"fast": {"registered_targets": False}}),
     "noisy + 30 ms joint lag": ("lag", {}),
 }
 LAG_S = 0.03
@@ -189,8 +189,9 @@ def render(r: dict) -> str:
         f"two at a time on one core each, scored on {r['eval_poses']} test poses against the TRUE mesh. "
         "'noisy' is `collect --noise` (D435-like depth noise 0.002 z^2, a 0.3 deg / 2 mm calibration error per camera, "
         f"grazing dropout 65-85 deg); the lag variant also reads the joints {LAG_S * 1e3:.0f} ms before each frame while "
-        "the arm moves at up to 0.5 rad/s per joint. 'earlier targets': the same training without the visibility labels "
-        "and the camera self-calibration.\n",
+        "the arm moves at up to 0.5 rad/s per joint. Every variant registers the cameras to each other before training; "
+        "'nominal-frame targets': the same training with its targets made in the cameras' nominal frame and the "
+        "registration applied only to the query points (the previous version; `--fast.no-registered-targets`).\n",
         "| Figure | " + " | ".join(names) + " | Target / reference |",
         "|---|" + "---|" * len(names) + "---|",
     ]

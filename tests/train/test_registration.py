@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import numpy as np
+import torch
 import pytest
 
 from conftest import small_rig
@@ -131,6 +132,7 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
         assert np.abs(np.subtract(r["translation_m"], l["translation_m"])).max() < 1e-6
         assert np.abs(np.subtract(r["rotation_rad"], l["rotation_rad"])).max() < 1e-6
     assert all(e["shift_left_max_mm"] < 0.2 * e["true_shift_max_mm"] for e in calibration_errors(learned, truth)["cameras"])
+    assert rec["targets"] == {"frame": "registered cameras"}  # the targets were made in its frame
     # a resume loads the corrections from the checkpoint and does not register again
     train(ds.path, run, replace(cfg, steps=5), resume=True, progress=False)
     again = read_run(run)
@@ -139,6 +141,10 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     run2 = train(ds.path, tmp_path / "run2", replace(cfg, fast=replace(cfg.fast, registration=replace(CFG, min_matches=10**9))), progress=False)
     rec2 = read_run(run2)
     assert "too little surface" in rec2["camera_registration"]["skipped"]
+    assert "targets" not in rec2  # nominal frame, the corrections learned at the query points
+    nominal = read_run(train(ds.path, tmp_path / "nominal", replace(cfg, fast=replace(cfg.fast, registered_targets=False)),
+                             progress=False))
+    assert "targets" not in nominal and nominal["camera_calibration"] == learned  # the same registration, applied at the queries
     e0 = calibration_errors(rec2["camera_calibration"], truth)["cameras"]
     assert all(r["shift_left_mm"] > 0.8 * r["true_shift_mm"] for r in e0)  # not corrected
     # registration off: no record of it
@@ -148,6 +154,56 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     # network units, 0.045 mm here) move them, a little
     refine = replace(cfg, fast=replace(cfg.fast, refine_registered_cameras=True))
     moved = read_run(train(ds.path, tmp_path / "refined", refine, progress=False))
+    assert "targets" not in moved
     d = max(np.abs(np.subtract(r["translation_m"], l["translation_m"])).max()
             for r, l in zip(moved["camera_registration"]["cameras"], moved["camera_calibration"]))
     assert 1e-7 < d < 0.25e-3
+
+
+def test_targets_in_the_registered_frame_are_nearer_the_true_distance(noisy):
+    """The targets made from the clouds moved by the registration (each camera by its own
+    correction) against those made in the nominal frame and corrected only at the query point
+    (what training did before): near the surface, where the cameras' disagreement matters,
+    the registered targets are nearer the exact SDF; the samples carry no camera (nothing
+    corrects them again)."""
+    from selfmodel.query.oracle import OracleSelfModel
+    from selfmodel.train.calibration import CameraCalibration
+    from selfmodel.train.loop import _corrections, _FastData
+    from selfmodel.train.registration import start_calibration
+    from selfmodel.train.samples import KIND_TARGET, SampleConfig
+
+    from scipy.spatial.transform import Rotation
+
+    ds, sim, pivot, _ = noisy
+    norm = ds.normalizer
+    # the rig's common error (no registration can see it: the robot standing elsewhere) is
+    # taken out of the comparison, applied to both sets of points before the exact SDF
+    M = [Tt @ np.linalg.inv(Tn) for Tn, Tt in zip(sim.T_nominal, sim.T_true)]
+    w_common = np.mean([Rotation.from_matrix(m[:3, :3]).as_rotvec() for m in M], axis=0)
+    t_common = np.mean([m[:3, :3] @ pivot + m[:3, 3] - pivot for m in M], axis=0)
+
+    def common(p_m):
+        return p_m + np.cross(w_common, p_m - pivot) + t_common
+
+    calib = CameraCalibration(len(sim.T_nominal), norm.points_to_net(pivot))
+    reg = start_calibration(calib, ds, ds.split["train"], norm, CFG)
+    assert "skipped" not in reg
+    corr = _corrections(calib.to_record(norm.distance_to_world(1.0), pivot))
+    idx = np.asarray(ds.split["train"][:6])
+    cfg = SampleConfig(surface=256, near=2048, uniform=256, free_space=False)
+    nominal = _FastData(ds, idx, norm, cfg, 0, False)
+    registered = _FastData(ds, idx, norm, cfg, 0, False, corr)
+    assert registered.corrected and np.all(registered.cam == -1) and (nominal.cam >= 0).any()
+    with torch.no_grad():
+        x_nom = calib(torch.from_numpy(nominal.x), torch.from_numpy(nominal.cam)).numpy()
+    oracle = OracleSelfModel(ds.robot)
+    errs = {}
+    for name, d, x in (("nominal", nominal, x_nom), ("registered", registered, registered.x)):
+        e = []
+        for k, i in enumerate(idx):
+            sel = (d.kind[k] == KIND_TARGET) & (np.abs(norm.distance_to_world(d.t[k])) < 0.01)
+            sel[: cfg.surface] = False
+            true = np.asarray(oracle.sdf(common(norm.points_to_world(x[k][sel])), ds.joints_rad[i]))
+            e.append(np.abs(true - norm.distance_to_world(d.t[k][sel])))
+        errs[name] = float(np.median(np.concatenate(e)))
+    assert errs["registered"] < 0.85 * errs["nominal"], errs

@@ -81,6 +81,11 @@ class FastTrainConfig:
     Off by default: measured on noisy wx200 data, the registration leaves 0.1-0.2 mm of each
     camera's displacement, and joint learning drifted back to 4-7 mm (a part's shape absorbs an
     offset on the sides only one camera sees)."""
+    registered_targets: bool = True
+    """After a successful camera registration (and without refining it), make every training
+    target from the clouds moved by it, so that the cameras agree before any distance is
+    computed (False: targets in the cameras' nominal frame, the correction applied only to
+    the query points, as before). Measured in BENCHMARKS.md, Noise."""
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     """With camera calibration: the cameras registered to each other from the clouds
     before training, where the learned corrections start (see :mod:`selfmodel.train.registration`)."""
@@ -192,7 +197,13 @@ class _FastData:
     """Training points, targets, their kinds and cameras of every train pose, in network
     units, computed once."""
 
-    def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer, cfg: SampleConfig, seed: int, progress: bool):
+    def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer, cfg: SampleConfig, seed: int, progress: bool,
+                 corrections=None):
+        """``corrections``: the cameras' estimated calibration errors (rotation vectors (C, 3)
+        rad, translations (C, 3) m, pivot (3,) m; see :func:`~.samples.corrected_cloud`): the
+        targets are made from the corrected clouds (so that the cameras agree where they see
+        the same surface before any target is computed), and the samples carry camera -1 (no
+        correction is applied to them again)."""
         from tqdm import tqdm
 
         S = cfg.surface + cfg.near + cfg.uniform
@@ -217,6 +228,8 @@ class _FastData:
             if self.noise_m < cfg.denoise_min_noise_m:
                 cfg = replace(cfg, denoise=False, fit_normals=False)
         self.denoised = bool(cfg.denoise and has_ids)
+        self.corrections = corrections if has_ids else None
+        self.corrected = self.corrections is not None
         chunk = 64
         bar = tqdm(total=len(idx), desc="targets", unit="pose", disable=not progress, file=sys.stderr, mininterval=0.5)
         for s in range(0, len(idx), chunk):
@@ -226,11 +239,12 @@ class _FastData:
             C = ds.gather("camera", sel) if has_ids else None
             for k, i in enumerate(sel):
                 rng = np.random.default_rng(np.random.SeedSequence([seed, 7, int(i)]))
-                x, t, kind, cam = pose_samples(P[k], N[k], lo, hi, cfg, rng, cameras, None if C is None else C[k])
+                x, t, kind, cam = pose_samples(P[k], N[k], lo, hi, cfg, rng, cameras, None if C is None else C[k],
+                                               self.corrections)
                 self.x[s + k] = norm.points_to_net(x)
                 self.t[s + k] = norm.distance_to_net(t)
                 self.kind[s + k] = kind
-                self.cam[s + k] = cam
+                self.cam[s + k] = -1 if self.corrected else cam
             bar.update(len(sel))
         bar.close()
 
@@ -422,6 +436,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 groups[-1]["lr_scale"] = 0.0  # the registration holds; the body does not move the cameras
                 for p_ in calib_cams.parameters():
                     p_.requires_grad_(False)
+                if cfg.fast.registered_targets:  # ... and the targets are made in its frame (below)
+                    record["targets"] = {"frame": "registered cameras"}
     fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
@@ -463,8 +479,13 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
         fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
-        data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress)
-        data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False)
+        corr = None
+        if record.get("targets", {}).get("frame") == "registered cameras" and calib_cams is not None:
+            record["camera_calibration"] = calib_cams.to_record(
+                norm.distance_to_world(1.0), norm.points_to_world(calib_cams.pivot.detach().cpu().numpy()))
+            corr = _corrections(record["camera_calibration"])
+        data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress, corr)
+        data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False, corr)
         if data_tr.noise_m is not None:  # what the targets were made from (see SampleConfig.denoise)
             record["depth_noise"] = {"estimated_m": round(data_tr.noise_m, 6), "denoised": data_tr.denoised}
     else:
@@ -565,6 +586,14 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     return out
 
 
+def _corrections(camera_calibration: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras' corrections as :func:`~.samples.corrected_cloud` takes them, from run.json's
+    ``camera_calibration`` (per camera: rotation vector, translation, the common pivot)."""
+    w = np.array([c["rotation_rad"] for c in camera_calibration], np.float64)
+    t = np.array([c["translation_m"] for c in camera_calibration], np.float64)
+    return w, t, np.asarray(camera_calibration[0]["pivot_m"], np.float64)
+
+
 def _fit_indices(train_idx: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     """The training poses whose targets are precomputed: a seeded subset of at most
     ``cfg.fast.max_poses`` (fast preset), in pose order."""
@@ -589,7 +618,8 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
         x = calib(x, torch.from_numpy(data_tr.cam[pick, :S]))
     grids, lows = build_evidence(model, x.numpy(), data_tr.q[pick], ec)
     val = np.asarray(split["val"][: ec.calibration_poses] or split["train"][: ec.calibration_poses])
-    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False)
+    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False,
+                   data_tr.corrections)
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
@@ -629,7 +659,10 @@ def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None
             calib = CameraCalibration(c["rot"].shape[0])
             calib.load_state_dict(c)
     split = raw["split"]
-    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.fast.samples, cfg.seed, False)
+    corr = None
+    if raw.get("targets", {}).get("frame") == "registered cameras" and raw.get("camera_calibration"):
+        corr = _corrections(raw["camera_calibration"])  # trained on targets in the registered frame
+    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.fast.samples, cfg.seed, False, corr)
     t0 = time.perf_counter()
     bound = _make_evidence(model, calib, data_tr, ds, split, norm, cfg, run.path)
     bound["seconds"] = round(time.perf_counter() - t0, 2)
