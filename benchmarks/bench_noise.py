@@ -66,26 +66,6 @@ def _datasets(work: Path, poses: int) -> dict[str, Path]:
     return out
 
 
-def _oracle_floor(data: Path, poses: list[int], resolution: int = 256, samples: int = 100_000) -> float:
-    """Chamfer-L1 (m) of the exact oracle meshed like the belief, against the true mesh."""
-    import trimesh
-
-    from selfmodel.data import Dataset
-    from selfmodel.query.evaluate import chamfer_l1
-    from selfmodel.query.meshing import model_mesh
-    from selfmodel.query.oracle import OracleSelfModel
-
-    ds = Dataset(data)
-    oracle = OracleSelfModel(ds.robot)
-    vals = []
-    for s, i in enumerate(poses):
-        q = ds[i].joints_rad
-        pred = np.asarray(trimesh.sample.sample_surface(model_mesh(oracle, q, resolution), samples, seed=2 * s)[0])
-        true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), samples, seed=2 * s + 1)[0])
-        vals.append(chamfer_l1(pred, true)[0])
-    return float(np.mean(vals))
-
-
 def _camera_report(run: Path, data: Path) -> dict | None:
     """Learned camera corrections against the simulated calibration errors (ground truth)."""
     from selfmodel.collect.rig import RigConfig
@@ -143,8 +123,11 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
         res["variants"][n] = {"dataset": str(d), "overrides": VARIANTS[n][1], "summary": ev["summary"],
                               "train_status": rec["status"], "bound": rec.get("bound"),
                               "cameras": _camera_report(outs[n], d)}
+    from selfmodel.data import Dataset
+    from selfmodel.query.evaluate import oracle_reference
+
     test = [int(i) for i in json.loads((outs["clean"] / "run.json").read_text())["split"]["test"][:n_eval]]
-    res["oracle_chamfer_m"] = _oracle_floor(data["clean"], test)
+    res["oracle"] = oracle_reference(Dataset(data["clean"]), test)  # the exact oracle on the same metrics and poses
     return res
 
 
@@ -161,17 +144,29 @@ def render(r: dict) -> str:
     def pct(n, k):
         return cell(n, k, 100, "{:.1f}%")
 
+    O = r.get("oracle") or {}
+
+    def ref(k, scale=1e3, fmt="{:.2f}"):
+        return "—" if k not in O else fmt.format(O[k] * scale)
+
     rows = [
-        ("Chamfer-L1 to the true mesh, 256^3 (mm)", lambda n: cell(n, "chamfer_true", fmt="{:.2f}"),
-         f"<= 3 mm on noisy data (target); exact oracle meshed the same way: {r['oracle_chamfer_m'] * 1e3:.2f}"),
-        ("Belief surface to the true mesh (mm, mean)", lambda n: cell(n, "accuracy_true", fmt="{:.2f}"), "ghost surfaces raise it"),
+        ("Chamfer-L1 to the true mesh, every link face, 256^3 (mm)", lambda n: cell(n, "chamfer_true", fmt="{:.2f}"),
+         f"exact oracle meshed the same way: {ref('chamfer_true')} (faces inside the body count)"),
+        ("Chamfer-L1 to the true body's outer surface, 256^3 (mm)", lambda n: cell(n, "chamfer_outer", fmt="{:.2f}"),
+         f"<= 3 mm on noisy data (target); exact oracle meshed the same way: {ref('chamfer_outer')}"),
+        ("Belief surface to the true mesh (mm, mean)", lambda n: cell(n, "accuracy_true", fmt="{:.2f}"),
+         f"ghost surfaces raise it; oracle {ref('accuracy_true')}"),
         ("Occupancy IoU", lambda n: cell(n, "iou", 1, "{:.3f}"), ">= 0.9 (target); oracle 1"),
-        ("Mean |belief SDF| on the true surface (mm)", lambda n: cell(n, "surface_abs_sdf", fmt="{:.2f}"), "oracle 0"),
-        ("p95 of it (mm)", lambda n: cell(n, "surface_abs_sdf_p95", fmt="{:.1f}"), "<= 3 mm on wx200 (target, clean)"),
-        ("True surface > 5 mm from the belief", lambda n: pct(n, "surface_far_share"), "<= 2% on wx200 (target, clean)"),
-        ("True surface unseen by the pose (> 1 cm from its cloud)", lambda n: pct(n, "unseen_share"), "—"),
+        ("Mean |belief SDF| on the true outer surface (mm)", lambda n: cell(n, "surface_abs_sdf", fmt="{:.2f}"),
+         f"oracle {ref('surface_abs_sdf')}"),
+        ("p95 of it (mm)", lambda n: cell(n, "surface_abs_sdf_p95", fmt="{:.1f}"),
+         f"<= 3 mm on wx200 (target, clean); oracle {ref('surface_abs_sdf_p95', fmt='{:.1f}')}"),
+        ("True outer surface > 5 mm from the belief", lambda n: pct(n, "surface_far_share"),
+         f"<= 2% on wx200 (target, clean); oracle {ref('surface_far_share', 100, '{:.1f}%')}"),
+        ("True outer surface unseen by the pose (> 1 cm from its cloud)", lambda n: pct(n, "unseen_share"), "—"),
         ("|belief SDF| there / on the seen surface (mm)",
-         lambda n: f"{cell(n, 'unseen_abs_sdf')} / {cell(n, 'seen_abs_sdf')}", "—"),
+         lambda n: f"{cell(n, 'unseen_abs_sdf')} / {cell(n, 'seen_abs_sdf')}",
+         f"oracle {ref('unseen_abs_sdf')} / {ref('seen_abs_sdf')}"),
         ("SDF error vs oracle within 1 cm / 1-5 cm (mm)",
          lambda n: f"{cell(n, 'sdf_mae_near')} / {cell(n, 'sdf_mae_mid')}", "oracle 0"),
         ("Error bound coverage (seen / unseen surface)",
@@ -191,7 +186,11 @@ def render(r: dict) -> str:
         f"grazing dropout 65-85 deg); the lag variant also reads the joints {LAG_S * 1e3:.0f} ms before each frame while "
         "the arm moves at up to 0.5 rad/s per joint. Every variant registers the cameras to each other before training; "
         "'nominal-frame targets': the same training with its targets made in the cameras' nominal frame and the "
-        "registration applied only to the query points (the previous version; `--fast.no-registered-targets`).\n",
+        "registration applied only to the query points (the previous version; `--fast.no-registered-targets`). The true surface is the outer surface of the true body: "
+        f"{ref('inner_face_share', 100, '{:.0f}%')} of the link meshes' area lies inside the body (faces under the turret, "
+        "link ends inside the next link), which no camera sees and the exact oracle itself is centimetres from; the "
+        "surface figures, the seen/unseen split and the SDF-error and bound points use the outer surface alone "
+        "(`selfmodel.query.evaluate`, module docstring).\n",
         "| Figure | " + " | ".join(names) + " | Target / reference |",
         "|---|" + "---|" * len(names) + "---|",
     ]

@@ -13,14 +13,27 @@ rows with the metrics below), and ``summary``: for every metric ``{"mean", "std"
 Metrics (metres unless named otherwise): ``chamfer_true``, ``chamfer_obs``,
 ``nn_chamfer_true``, ``nn_chamfer_obs``, ``random_chamfer_true``, ``random_chamfer_obs``,
 ``sdf_mae_near`` (|d| < 1 cm), ``sdf_mae_mid`` (1-5 cm), ``iou`` (0-1), ``mesh_seconds``, and
+``chamfer_outer`` (``accuracy_outer``, ``completeness_outer``: the same against the true body's
+outer surface alone, see below), ``inner_face_share`` (the share of the link meshes' area that
+lies inside the body), and
 the metrics without a meshing floor (:func:`surface_metrics`): ``surface_abs_sdf`` (mean |belief
-SDF| at samples of the true surface above the floor), ``surface_abs_sdf_p95``,
+SDF| at samples of the true body's outer surface above the floor), ``surface_abs_sdf_p95``,
 ``surface_far_share`` (share of those samples where |belief SDF| > 5 mm), ``unseen_share`` (share
 farther than 1 cm from that pose's observed cloud), ``seen_abs_sdf`` and ``unseen_abs_sdf`` (the
 mean |belief SDF| on each part of the split); for a model with an error bound
 (:func:`bound_metrics`, over the SDF-error points): ``bound_coverage`` (share with |true -
 predicted| <= bound), ``bound_mean`` (m), and both for the seen and the unseen surface
 (``bound_coverage_seen``, ``bound_mean_unseen``, ...).
+
+**The true surface** is the outer surface of the true body, not every face of its link meshes:
+link meshes overlap at the joints (a link's end inside the next one, a turret's faces under
+the shoulder), and a face inside another link is no surface of the body: no camera can see it,
+and the exact oracle itself is centimetres away from it (on the wx200 13% of the link meshes'
+area lies more than 5 mm inside the body). A sample of the posed link meshes is on the outer
+surface when the exact SDF there is at least ``-EvalConfig.outer_tol_m`` (the oracle is
+accurate to about 0.25 mm on the wx200's outer surface). The surface metrics, the seen/unseen
+split and the points of the SDF error and of the bound are drawn from the outer surface;
+``chamfer_true`` keeps every face (comparable with earlier figures), ``chamfer_outer`` does not.
 
 :func:`structure_errors` scores a learned kinematic tree against the true one (joint types,
 parents, axis angles, axis-line distances); it is a diagnostic: nothing trains on it.
@@ -65,6 +78,9 @@ class EvalConfig:
     """Uniform points in the bounds for occupancy IoU."""
     seed: int = 0
     """Seed of the samples and of the random baseline."""
+    outer_tol_m: float = 0.001
+    """A sample of the posed link meshes belongs to the true body's outer surface when the exact
+    SDF there is at least minus this (metres); deeper samples are faces inside the body."""
 
 
 def chamfer_l1(pred_pts: np.ndarray, target_pts: np.ndarray) -> tuple[float, float, float]:
@@ -79,6 +95,42 @@ def chamfer_l1(pred_pts: np.ndarray, target_pts: np.ndarray) -> tuple[float, flo
 FLOOR_CLEARANCE_M = 0.002
 """True-surface samples lower than this lie on the floor (the base's underside): no camera can
 see them, and no metric counts them."""
+
+
+def outer_surface(oracle, q_rad: np.ndarray, points_m: np.ndarray, tol_m: float = 0.001) -> np.ndarray:
+    """Which samples (N,) of the posed link meshes lie on the true body's outer surface (the
+    exact SDF there at least ``-tol_m``; see the module docstring), as a bool mask."""
+    with torch.no_grad():
+        d = np.asarray(oracle.sdf(np.asarray(points_m, float), q_rad), dtype=np.float64).reshape(-1)
+    return d >= -float(tol_m)
+
+
+def oracle_reference(ds: Dataset, poses, resolution: int = 256, samples: int = 100_000,
+                     tol_m: float = 0.001) -> dict:
+    """What the exact oracle itself scores on the metrics :func:`evaluate` reports, on poses of
+    ``ds`` (means over the poses, metres): meshed like a belief, its Chamfer-L1 to every link
+    face (``chamfer_true``, with accuracy and completeness) and to the outer surface
+    (``chamfer_outer``), ``inner_face_share``, and :func:`surface_metrics` (0 up to the oracle's
+    own accuracy: the reference beside every model's figure)."""
+    import trimesh
+
+    oracle = OracleSelfModel(ds.robot)
+    rows = []
+    for s, i in enumerate(poses):
+        q = ds[int(i)].joints_rad
+        t = time.perf_counter()
+        mesh = model_mesh(oracle, q, resolution)
+        row = {"mesh_seconds": time.perf_counter() - t}
+        pred = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=2 * s)[0])
+        true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), samples, seed=2 * s + 1)[0])
+        outer = outer_surface(oracle, q, true, tol_m)
+        row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred, true)
+        row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred, true[outer])
+        row["inner_face_share"] = float(1.0 - outer.mean())
+        row.update(surface_metrics(oracle, q, true[outer], ds[int(i)].points_m))
+        rows.append(row)
+    return {"poses": [int(i) for i in poses], "resolution": int(resolution),
+            **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}}
 
 
 def surface_metrics(model, q_rad: np.ndarray, true_points_m: np.ndarray, observed_m: np.ndarray,
@@ -232,6 +284,8 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
     check_compatible(model, ds)
     if cfg.split not in ("train", "val", "test"):
         raise SelfModelError(f"unknown split {cfg.split!r}; use train, val or test")
+    if not (np.isfinite(cfg.outer_tol_m) and cfg.outer_tol_m >= 0):
+        raise SelfModelError(f"--outer-tol-m must be a distance >= 0 (metres); got {cfg.outer_tol_m}")
     split = model.record.split
     idx = np.asarray(split[cfg.split], dtype=np.int64)
     idx = idx[idx < len(ds)]
@@ -257,20 +311,23 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         pred_s = np.asarray(trimesh.sample.sample_surface(mesh, cfg.chamfer_samples, seed=s)[0])
         true_s, tri = trimesh.sample.sample_surface(true, cfg.chamfer_samples, seed=s + 1)
         true_s = np.asarray(true_s)
+        outer = outer_surface(oracle, q, true_s, cfg.outer_tol_m)
         obs = pose.points_m
         nn = int(train_idx[np.argmin(np.linalg.norm(q_train - q, axis=1))])
         rnd = int(train_idx[rng.integers(len(train_idx))])
         nn_pts, rnd_pts = ds[nn].points_m, ds[rnd].points_m
         row = {"pose": int(i), "mesh_seconds": t_mesh, "nn_pose": nn, "random_pose": rnd}
         row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred_s, true_s)
+        row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred_s, true_s[outer])
+        row["inner_face_share"] = float(1.0 - outer.mean())
         row["chamfer_obs"] = chamfer_l1(pred_s, obs)[0]
         row["nn_chamfer_true"] = chamfer_l1(nn_pts, true_s)[0]
         row["nn_chamfer_obs"] = chamfer_l1(nn_pts, obs)[0]
         row["random_chamfer_true"] = chamfer_l1(rnd_pts, true_s)[0]
         row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
-        row.update(surface_metrics(model, q, true_s, obs))
-        # SDF error against the exact oracle near the true surface
-        k = rng.integers(0, len(true_s), cfg.sdf_samples)
+        row.update(surface_metrics(model, q, true_s[outer], obs))
+        # SDF error against the exact oracle near the true (outer) surface
+        k = np.flatnonzero(outer)[rng.integers(0, int(outer.sum()), cfg.sdf_samples)]
         offs = rng.uniform(-0.05, 0.05, cfg.sdf_samples)
         p = true_s[k] + np.asarray(true.face_normals[tri[k]]) * offs[:, None]
         p = np.clip(p, lo, hi)
@@ -329,7 +386,10 @@ def markdown_table(result: dict) -> str:
         f"{mm('sdf_mae_mid')} mm at 1-5 cm. Occupancy IoU {s['iou']['mean']:.3f}. "
         f"Mesh time {s['mesh_seconds']['mean']:.2f} s per pose.",
         "",
-        f"Without meshing, at samples of the true surface above the floor: mean |belief SDF| "
+        f"Chamfer-L1 to the true body's outer surface alone: {mm('chamfer_outer')} mm "
+        f"({100 * s['inner_face_share']['mean']:.1f}% of the link meshes' area lies inside the body).",
+        "",
+        f"Without meshing, at samples of the true body's outer surface above the floor: mean |belief SDF| "
         f"{mm('surface_abs_sdf')} mm (p95 {mm('surface_abs_sdf_p95')} mm); "
         f"{100 * s['surface_far_share']['mean']:.1f}% farther than 5 mm from the belief. "
         f"{100 * s['unseen_share']['mean']:.1f}% of that surface is more than 1 cm from the pose's own cloud: "
@@ -347,4 +407,5 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "structure_errors", "surface_metrics"]
+__all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "oracle_reference", "outer_surface",
+           "structure_errors", "surface_metrics"]

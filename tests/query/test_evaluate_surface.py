@@ -1,0 +1,52 @@
+"""The true surface the evaluation scores a belief on: the outer surface of the true body, not
+every face of the overlapping link meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from selfmodel.query import OracleSelfModel
+from selfmodel.query.evaluate import outer_surface, surface_metrics
+from selfmodel.robots import load_robot
+
+Q = np.array([0.3, -0.4, 0.5, 0.2])
+
+
+@pytest.fixture(scope="module")
+def robot():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    r = load_robot("wx200")
+    yield r
+    r.close()
+    torch.set_num_threads(n)
+
+
+def test_faces_inside_another_link_are_not_the_surface(robot):
+    """Per closed shape of the posed body, the samples the mask drops lie inside another shape,
+    and those more than 2 mm inside one are dropped (depths from trimesh's signed distance to
+    the other shapes, an independent path; shallower overlaps, such as faces flush with another
+    shape's, are within the tolerance); the exact oracle scores zero on what is kept while it
+    scores far from zero on every face."""
+    oracle = OracleSelfModel(robot)
+    parts = [m for m in robot.posed_mesh(Q).split(only_watertight=False) if m.is_watertight]
+    assert len(parts) >= 5
+    dropped, total = 0, 0
+    for c, part in enumerate(parts):
+        pts = np.asarray(trimesh.sample.sample_surface(part, 600, seed=c)[0])
+        outer = outer_surface(oracle, Q, pts)
+        depth = np.max([trimesh.proximity.signed_distance(o, pts) for j, o in enumerate(parts) if j != c], axis=0)
+        assert np.all(depth[~outer] > 0), c  # nothing dropped that no other shape holds
+        assert np.all(~outer[depth > 0.002]), c  # deep inside another shape: not the surface
+        dropped, total = dropped + int((~outer).sum()), total + len(pts)
+    assert dropped / total > 0.05  # the wx200's shapes overlap (turret, joints)
+    true = np.asarray(trimesh.sample.sample_surface(robot.posed_mesh(Q), 20000, seed=0)[0])
+    obs = true[::10]
+    outer = outer_surface(oracle, Q, true)
+    kept = surface_metrics(oracle, Q, true[outer], obs)
+    every = surface_metrics(oracle, Q, true, obs)
+    assert kept["surface_far_share"] == 0 and kept["surface_abs_sdf"] < 2e-4
+    assert every["surface_far_share"] > 0.05  # what the old definition charged the exact oracle
