@@ -210,6 +210,9 @@ def _render_robot(name: str, r: dict) -> list[str]:
 
     ratio = p["chamfer_true"]["mean"] / f["chamfer_true"]["mean"]
     fs, ps = P["fast"]["train_status"], P["paper"]["train_status"]
+    # surface figures measured on every link face (the earlier definition) or on the true body's outer surface
+    surf = ("true outer surface" if "chamfer_outer" in f
+            else "true surface (every link face, faces inside the body included: an earlier definition)")
     lines = [
         f"### {name} ({Path(r['dataset']).name}, {r['minutes']:g} min of training each, side by side on one core each, "
         f"{r['eval_poses']} test poses)\n",
@@ -222,10 +225,10 @@ def _render_robot(name: str, r: dict) -> list[str]:
         f"| SDF error vs oracle, within 1 cm (mm) | {mm(f, 'sdf_mae_near')} | {mm(p, 'sdf_mae_near')} | oracle: 0 |",
         f"| SDF error vs oracle, 1-5 cm (mm) | {mm(f, 'sdf_mae_mid')} | {mm(p, 'sdf_mae_mid')} | oracle: 0 |",
         f"| Occupancy IoU | {f['iou']['mean']:.3f} | {p['iou']['mean']:.3f} | oracle: 1 |",
-        *([f"| Mean / p95 of |belief SDF| on the true surface above the floor (mm, no meshing) | "
+        *([f"| Mean / p95 of |belief SDF| on the {surf} above the floor (mm, no meshing) | "
            f"{f['surface_abs_sdf']['mean'] * 1e3:.2f} / {f['surface_abs_sdf_p95']['mean'] * 1e3:.1f} | "
            f"{p['surface_abs_sdf']['mean'] * 1e3:.2f} / {p['surface_abs_sdf_p95']['mean'] * 1e3:.1f} | oracle: 0 |",
-           f"| True surface > 5 mm from the belief | {f['surface_far_share']['mean'] * 100:.1f}% | "
+           f"| {surf[0].upper() + surf[1:]} > 5 mm from the belief | {f['surface_far_share']['mean'] * 100:.1f}% | "
            f"{p['surface_far_share']['mean'] * 100:.1f}% | <= 2% wx200, <= 5% kuka (target) |",
            f"| Unseen by the pose (> 1 cm from its cloud): share; |belief SDF| unseen / seen (mm) | "
            f"{f['unseen_share']['mean'] * 100:.0f}%; {f['unseen_abs_sdf']['mean'] * 1e3:.1f} / {f['seen_abs_sdf']['mean'] * 1e3:.1f} | "

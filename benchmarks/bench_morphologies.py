@@ -194,26 +194,11 @@ def _structure(run: Path, oracle) -> dict:
 
 
 def _oracle_floor(oracle, ds, poses: list[int], st: Settings) -> dict:
-    """The exact oracle meshed like the beliefs, against the true mesh, on the same poses."""
-    import numpy as np
-    import trimesh
+    """The exact oracle meshed like the beliefs, against the true mesh, on the same poses; and
+    its own figures on the surface metrics (see :func:`selfmodel.query.evaluate.oracle_reference`)."""
+    from selfmodel.query.evaluate import EvalConfig, oracle_reference
 
-    from selfmodel.query.evaluate import EvalConfig, chamfer_l1
-    from selfmodel.query.meshing import model_mesh
-
-    n = EvalConfig().chamfer_samples
-    rows = []
-    for s, i in enumerate(poses):
-        q = ds[int(i)].joints_rad
-        t = time.perf_counter()
-        mesh = model_mesh(oracle, q, st.resolution)
-        sec = time.perf_counter() - t
-        pred = np.asarray(trimesh.sample.sample_surface(mesh, n, seed=2 * s)[0])
-        true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), n, seed=2 * s + 1)[0])
-        c, acc, comp = chamfer_l1(pred, true)
-        rows.append({"pose": int(i), "chamfer_true": c, "accuracy_true": acc, "completeness_true": comp, "mesh_seconds": sec})
-    return {"poses": [int(i) for i in poses], "resolution": st.resolution,
-            **{k: float(np.mean([r[k] for r in rows])) for k in ("chamfer_true", "accuracy_true", "completeness_true", "mesh_seconds")}}
+    return oracle_reference(ds, poses, st.resolution, EvalConfig().chamfer_samples)
 
 
 def measure_robot(name: str, st: Settings, work: Path) -> dict:
@@ -357,10 +342,16 @@ def render(r: dict) -> str:
         ("Belief surface -> true mesh, mean (mm); the oracle's beside it",
          lambda n: f"{_num(S(n, 'fast', 'accuracy_true'), '{:.2f}', 1e3)} ({_num(_get(R[n], 'oracle', 'accuracy_true'), '{:.2f}', 1e3)})",
          f"<= {TARGETS['accuracy_mm']:g} mm"),
-        ("Mean |belief SDF| on the true surface above the floor (mm, no meshing)",
-         lambda n: _num(S(n, "fast", "surface_abs_sdf"), "{:.2f}", 1e3), f"<= {TARGETS['surface_abs_sdf_mm']:g} mm; oracle 0"),
-        ("True surface above the floor > 5 mm from the belief", lambda n: _num(S(n, "fast", "surface_far_share"), "{:.1f}%", 100),
-         "oracle 0%"),
+        ("Chamfer-L1 to the true body's outer surface, fast (oracle's) (mm)",
+         lambda n: f"{_num(S(n, 'fast', 'chamfer_outer'), '{:.2f}', 1e3)} ({_num(_get(R[n], 'oracle', 'chamfer_outer'), '{:.2f}', 1e3)})",
+         "faces inside the body left out; '—': measured before this figure existed, and the two rows below then "
+         "count every link face (faces inside the body included)"),
+        ("Mean |belief SDF| on the true surface above the floor (mm, no meshing); the oracle's",
+         lambda n: f"{_num(S(n, 'fast', 'surface_abs_sdf'), '{:.2f}', 1e3)} ({_num(_get(R[n], 'oracle', 'surface_abs_sdf'), '{:.2f}', 1e3)})",
+         f"<= {TARGETS['surface_abs_sdf_mm']:g} mm"),
+        ("True surface above the floor > 5 mm from the belief; the oracle's",
+         lambda n: f"{_num(S(n, 'fast', 'surface_far_share'), '{:.1f}%', 100)} ({_num(_get(R[n], 'oracle', 'surface_far_share'), '{:.1f}%', 100)})",
+         "—"),
         ("Occupancy IoU", lambda n: _num(S(n, "fast", "iou"), "{:.3f}"), "oracle 1"),
         ("SDF queries per second (one pose, 200k uniform points)", lambda n: _num(P(n, "fast", "queries_per_s"), "{:.2f} M", 1e-6),
          f">= {TARGETS['queries_per_s'] / 1e6:g} M"),

@@ -50,3 +50,18 @@ def test_faces_inside_another_link_are_not_the_surface(robot):
     every = surface_metrics(oracle, Q, true, obs)
     assert kept["surface_far_share"] == 0 and kept["surface_abs_sdf"] < 2e-4
     assert every["surface_far_share"] > 0.05  # what the old definition charged the exact oracle
+
+
+def test_bound_coverage_split_outside_and_inside():
+    """The bound's coverage outside and inside the true body, and the planner's one-sided
+    condition: true distance >= predicted - bound (a model that says 'nearer' is safe)."""
+    from selfmodel.query.evaluate import bound_metrics
+
+    true = np.array([0.02, 0.02, 0.02, 0.02, -0.01, -0.01])
+    pred = np.array([0.021, 0.01, 0.035, 0.02, -0.03, -0.01])  # ok, nearer by 1 cm, farther by 1.5 cm, ok; inside: off 2 cm, ok
+    bound = np.full(6, 0.005)
+    base = np.zeros((6, 3))
+    m = bound_metrics(np.abs(pred - true), bound, base, base, true_sdf_m=true, pred_sdf_m=pred)
+    assert m["bound_coverage_outside"] == pytest.approx(0.5) and m["bound_coverage_inside"] == pytest.approx(0.5)
+    assert m["bound_safe_outside"] == pytest.approx(0.75)  # only the one predicted farther than it is breaks it
+    assert m["bound_coverage"] == pytest.approx(0.5) and "bound_safe_outside" not in bound_metrics(np.abs(pred - true), bound, base, base)

@@ -23,7 +23,9 @@ farther than 1 cm from that pose's observed cloud), ``seen_abs_sdf`` and ``unsee
 mean |belief SDF| on each part of the split); for a model with an error bound
 (:func:`bound_metrics`, over the SDF-error points): ``bound_coverage`` (share with |true -
 predicted| <= bound), ``bound_mean`` (m), and both for the seen and the unseen surface
-(``bound_coverage_seen``, ``bound_mean_unseen``, ...).
+(``bound_coverage_seen``, ``bound_mean_unseen``, ...), outside and inside the true body
+(``bound_coverage_outside``, ``bound_coverage_inside``, ...), and ``bound_safe_outside`` (the share
+of the points outside whose true distance is at least the predicted one less the bound).
 
 **The true surface** is the outer surface of the true body, not every face of its link meshes:
 link meshes overlap at the joints (a link's end inside the next one, a turret's faces under
@@ -156,18 +158,29 @@ def surface_metrics(model, q_rad: np.ndarray, true_points_m: np.ndarray, observe
 
 
 def bound_metrics(err_m: np.ndarray, bound_m: np.ndarray, base_points_m: np.ndarray, observed_m: np.ndarray,
-                  unseen_m: float = 0.01) -> dict:
+                  unseen_m: float = 0.01, true_sdf_m: np.ndarray | None = None,
+                  pred_sdf_m: np.ndarray | None = None) -> dict:
     """How well an error bound holds: the share of points whose true error is within the bound
     (coverage) and the mean bound, over all points and split by whether the true-surface point
-    each was drawn from lies within ``unseen_m`` of the pose's observed cloud."""
+    each was drawn from lies within ``unseen_m`` of the pose's observed cloud. With the true and
+    predicted SDF: also split into the points outside the true body (``_outside``: what a planner
+    asks about) and inside it (``_inside``), and ``bound_safe_outside``: the share of the points
+    outside whose true distance is at least ``predicted - bound`` (the clearance a planner with
+    the bound assumes; an error the other way only makes it keep farther away)."""
     from scipy.spatial import cKDTree
 
     unseen = cKDTree(observed_m).query(base_points_m, workers=-1)[0] > unseen_m
     ok = err_m <= bound_m
     out = {"bound_coverage": float(ok.mean()), "bound_mean": float(bound_m.mean())}
-    for name, m in (("seen", ~unseen), ("unseen", unseen)):
+    parts = [("seen", ~unseen), ("unseen", unseen)]
+    if true_sdf_m is not None:
+        parts += [("outside", true_sdf_m > 0), ("inside", true_sdf_m <= 0)]
+    for name, m in parts:
         out[f"bound_coverage_{name}"] = float(ok[m].mean()) if m.any() else float("nan")
         out[f"bound_mean_{name}"] = float(bound_m[m].mean()) if m.any() else float("nan")
+    if true_sdf_m is not None and pred_sdf_m is not None:
+        m = true_sdf_m > 0
+        out["bound_safe_outside"] = float((true_sdf_m[m] >= pred_sdf_m[m] - bound_m[m]).mean()) if m.any() else float("nan")
     return out
 
 
@@ -339,7 +352,7 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
                 d_model = np.asarray(model.sdf(p, q))
         err = np.abs(d_model - d_true)
         if model.has_bound:
-            row.update(bound_metrics(err, bound, true_s[k], obs))
+            row.update(bound_metrics(err, bound, true_s[k], obs, true_sdf_m=d_true, pred_sdf_m=d_model))
         near, mid = np.abs(d_true) < 0.01, (np.abs(d_true) >= 0.01) & (np.abs(d_true) < 0.05)
         row["sdf_mae_near"] = float(err[near].mean()) if near.any() else float("nan")
         row["sdf_mae_mid"] = float(err[mid].mean()) if mid.any() else float("nan")
@@ -401,7 +414,9 @@ def markdown_table(result: dict) -> str:
             f"Error bound (points within 5 cm of the true surface): |true - predicted| <= bound for "
             f"{100 * s['bound_coverage']['mean']:.1f}% ({100 * s['bound_coverage_seen']['mean']:.1f}% on the seen "
             f"surface, {100 * s['bound_coverage_unseen']['mean']:.1f}% on the unseen); mean bound {mm('bound_mean')} mm "
-            f"(seen {mm('bound_mean_seen')}, unseen {mm('bound_mean_unseen')}).",
+            f"(seen {mm('bound_mean_seen')}, unseen {mm('bound_mean_unseen')}). Outside the true body "
+            f"{100 * s['bound_coverage_outside']['mean']:.1f}% (and the true distance at least the predicted one less "
+            f"the bound for {100 * s['bound_safe_outside']['mean']:.1f}%), inside it {100 * s['bound_coverage_inside']['mean']:.1f}%.",
             "",
         ]
     return "\n".join(lines)
