@@ -188,6 +188,52 @@ def test_the_urdf_posed_in_pybullet_is_the_belief(box_arm_run, box_export):
         bullet.close()
 
 
+def _outer_samples(meshes: list[trimesh.Trimesh], n: int, seed: int) -> np.ndarray:
+    """Samples of the union's surface: of each mesh, those inside no other mesh of the list."""
+    area = np.array([m.area for m in meshes])
+    out = []
+    for k, m in enumerate(meshes):
+        s = trimesh.sample.sample_surface(m, max(50, int(n * area[k] / area.sum())), seed=seed + k)[0]
+        inside = np.zeros(len(s), bool)
+        for i, other in enumerate(meshes):
+            if i != k and other.is_watertight:
+                inside |= other.contains(s)
+        out.append(s[~inside])
+    return np.concatenate(out)
+
+
+def union_chamfer_m(a: list[trimesh.Trimesh], b: list[trimesh.Trimesh], n: int = 1500) -> float:
+    """Symmetric point-to-surface Chamfer-L1 (metres) between the surfaces of two unions of meshes."""
+    d_a = np.min([closest_point(m, _outer_samples(a, n, 3))[1] for m in b], axis=0)
+    d_b = np.min([closest_point(m, _outer_samples(b, n, 30))[1] for m in a], axis=0)
+    return float((d_a.mean() + d_b.mean()) / 2)
+
+
+def test_the_exported_urdf_is_as_near_the_true_robot_as_the_belief(box_arm_run, box_export):
+    """Posed in PyBullet at held-out joints, the exported links are no farther from the true
+    robot (its closed shapes, posed by the dataset's robot) than the belief itself is, within
+    the export's tolerance: the export loses nothing of what was learned."""
+    from selfmodel.data import Dataset
+    from selfmodel.run import RunFolder
+
+    model, ex = box_export
+    robot = Dataset(RunFolder(box_arm_run).read().dataset_folder()).robot
+    bullet = PyBulletUrdf(ex.urdf_path)
+    try:
+        for q in held_out_joints(box_arm_run)[:3]:
+            true = [m for m in robot.posed_mesh(q).split(only_watertight=False) if m.is_watertight]
+            exported = posed_link_meshes(ex, bullet.link_frames(model.joint_names, q))
+            c_belief = union_chamfer_m(true, [model.mesh(q, resolution=RES)])
+            c_export = union_chamfer_m(true, exported)
+            assert c_export <= c_belief + TOL_M, f"q={q}: export {c_export * 1e3:.2f} mm, belief {c_belief * 1e3:.2f} mm"
+            assert c_belief < 0.05  # a belief of the box arm, not of something else
+            # negative control: the export posed 0.3 rad off is farther from the true robot at q
+            wrong = posed_link_meshes(ex, bullet.link_frames(model.joint_names, q + (0.3 if q[0] < 1.0 else -0.3)))
+            assert union_chamfer_m(true, wrong) > c_belief + TOL_M
+    finally:
+        bullet.close()
+
+
 def test_yourdfpy_loads_it_and_its_joints_are_the_structure(box_arm_run, box_export):
     import yourdfpy
 
