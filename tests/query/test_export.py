@@ -133,17 +133,7 @@ def union_to_belief_m(posed: list[trimesh.Trimesh], belief: trimesh.Trimesh, n: 
     meshes and the belief mesh (see the module docstring)."""
     a = trimesh.sample.sample_surface(belief, n, seed=3)[0]
     d_a = np.min([closest_point(m, a)[1] for m in posed], axis=0)
-    area = np.array([m.area for m in posed])
-    outside = []
-    for k, m in enumerate(posed):
-        s = trimesh.sample.sample_surface(m, max(50, int(n * area[k] / area.sum())), seed=10 + k)[0]
-        inside = np.zeros(len(s), bool)
-        for i, other in enumerate(posed):
-            if i != k:
-                inside |= other.contains(s)
-        outside.append(s[~inside])
-    b = np.concatenate(outside)
-    d_b = closest_point(belief, b)[1]
+    d_b = closest_point(belief, _outer_samples(posed, n, 10))[1]
     return float((d_a.mean() + d_b.mean()) / 2)
 
 
