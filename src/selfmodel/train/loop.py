@@ -229,7 +229,6 @@ class _FastData:
                 cfg = replace(cfg, denoise=False, fit_normals=False)
         self.denoised = bool(cfg.denoise and has_ids)
         self.corrections = corrections if has_ids else None
-        self.corrected = self.corrections is not None
         chunk = 64
         bar = tqdm(total=len(idx), desc="targets", unit="pose", disable=not progress, file=sys.stderr, mininterval=0.5)
         for s in range(0, len(idx), chunk):
@@ -247,6 +246,11 @@ class _FastData:
                 self.cam[s + k] = -1 if self.corrected else cam
             bar.update(len(sel))
         bar.close()
+
+    @property
+    def corrected(self) -> bool:
+        """Whether the targets were made from the cameras' corrected clouds."""
+        return self.corrections is not None
 
     def batch(self, rng: np.random.Generator, B: int, M: int):
         p = rng.integers(0, len(self.x), B)
@@ -437,7 +441,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 for p_ in calib_cams.parameters():
                     p_.requires_grad_(False)
                 if cfg.fast.registered_targets:  # ... and the targets are made in its frame (below)
-                    record["targets"] = {"frame": "registered cameras"}
+                    record["targets"] = {"frame": REGISTERED_FRAME}
     fit = _Fit(model, calib_cams)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     step, spent = int(record["status"]["step"]), float(record["status"]["seconds"])
@@ -479,11 +483,10 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
         fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
-        corr = None
-        if record.get("targets", {}).get("frame") == "registered cameras" and calib_cams is not None:
+        if record.get("targets", {}).get("frame") == REGISTERED_FRAME:
             record["camera_calibration"] = calib_cams.to_record(
                 norm.distance_to_world(1.0), norm.points_to_world(calib_cams.pivot.detach().cpu().numpy()))
-            corr = _corrections(record["camera_calibration"])
+        corr = _registered_corrections(record)
         data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress, corr)
         data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False, corr)
         if data_tr.noise_m is not None:  # what the targets were made from (see SampleConfig.denoise)
@@ -586,6 +589,18 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     return out
 
 
+REGISTERED_FRAME = "registered cameras"
+"""run.json ``targets.frame`` of a run whose targets were made from the registered clouds."""
+
+
+def _registered_corrections(record: dict):
+    """The corrections a run's targets were made with (see :func:`_corrections`), or None when
+    its targets are in the cameras' nominal frame."""
+    if record.get("targets", {}).get("frame") != REGISTERED_FRAME or not record.get("camera_calibration"):
+        return None
+    return _corrections(record["camera_calibration"])
+
+
 def _corrections(camera_calibration: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cameras' corrections as :func:`~.samples.corrected_cloud` takes them, from run.json's
     ``camera_calibration`` (per camera: rotation vector, translation, the common pivot)."""
@@ -618,8 +633,7 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
         x = calib(x, torch.from_numpy(data_tr.cam[pick, :S]))
     grids, lows = build_evidence(model, x.numpy(), data_tr.q[pick], ec)
     val = np.asarray(split["val"][: ec.calibration_poses] or split["train"][: ec.calibration_poses])
-    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False,
-                   data_tr.corrections)
+    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False, data_tr.corrections)
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
@@ -659,10 +673,8 @@ def rebuild_evidence(run_dir: str | Path, evidence: EvidenceConfig | None = None
             calib = CameraCalibration(c["rot"].shape[0])
             calib.load_state_dict(c)
     split = raw["split"]
-    corr = None
-    if raw.get("targets", {}).get("frame") == "registered cameras" and raw.get("camera_calibration"):
-        corr = _corrections(raw["camera_calibration"])  # trained on targets in the registered frame
-    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.fast.samples, cfg.seed, False, corr)
+    data_tr = _FastData(ds, _fit_indices(np.asarray(split["train"]), cfg), norm, cfg.fast.samples, cfg.seed, False,
+                        _registered_corrections(raw))
     t0 = time.perf_counter()
     bound = _make_evidence(model, calib, data_tr, ds, split, norm, cfg, run.path)
     bound["seconds"] = round(time.perf_counter() - t0, 2)
