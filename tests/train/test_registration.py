@@ -207,3 +207,38 @@ def test_targets_in_the_registered_frame_are_nearer_the_true_distance(noisy):
             e.append(np.abs(true - norm.distance_to_world(d.t[k][sel])))
         errs[name] = float(np.median(np.concatenate(e)))
     assert errs["registered"] < 0.85 * errs["nominal"], errs
+
+
+
+def test_the_free_space_test_looks_from_the_corrected_cameras(noisy):
+    """A cloud moved by the cameras' corrections is seen through from the cameras moved the
+    same way: with the exact simulated errors as corrections, those are the true cameras (to
+    first order), and the samples that the free-space test then calls seen through lie outside
+    the true body."""
+    from scipy.spatial.transform import Rotation
+
+    from selfmodel.query.oracle import OracleSelfModel
+    from selfmodel.train.samples import SampleConfig, corrected_camera_poses, pose_samples
+
+    ds, sim, pivot, _ = noisy
+    cams = RigConfig.from_dict(ds.manifest["rig"]).cameras
+    M = [Tt @ np.linalg.inv(Tn) for Tn, Tt in zip(sim.T_nominal, sim.T_true)]
+    w = np.array([Rotation.from_matrix(m[:3, :3]).as_rotvec() for m in M])
+    t = np.array([m[:3, :3] @ pivot + m[:3, 3] - pivot for m in M])
+    T_nom = np.array([c.T_world_camera() for c in cams])
+    T_corr = corrected_camera_poses(T_nom, (w, t, pivot))
+    err = np.abs(T_corr - np.array(sim.T_true))
+    assert err.max() < 2e-4 and np.abs(T_nom - np.array(sim.T_true)).max() > 20 * err.max()
+    with pytest.raises(ValueError, match="5 cameras but 2 corrections"):
+        corrected_camera_poses(T_nom, (w[:2], t[:2], pivot))
+    oracle = OracleSelfModel(ds.robot)
+    lo, hi = ds.bounds_m
+    idx = ds.split["train"][:4]
+    cfg = SampleConfig(surface=0, near=4096, uniform=1024, denoise=False)
+    for i, C in zip(idx, ds.gather("camera", idx)):
+        pose = ds[int(i)]
+        x, tg, kind, _ = pose_samples(pose.points_m, pose.normals, lo, hi, cfg, np.random.default_rng(int(i)), cams,
+                                      C.astype(int), (w, t, pivot))
+        true = np.asarray(oracle.sdf(x, pose.joints_rad))
+        free = tg > cfg.free_margin_m  # made positive by the free-space test or far outside anyway
+        assert (true[free] > -0.003).mean() > 0.995

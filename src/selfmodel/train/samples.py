@@ -108,14 +108,16 @@ KIND_TARGET, KIND_BOUND = 0, 1
 class _ZBuffers:
     """The cloud of one pose splatted into a coarse depth image per camera (OpenCV axes)."""
 
-    def __init__(self, cloud_m: np.ndarray, cameras, width: int):
+    def __init__(self, cloud_m: np.ndarray, cameras, width: int, T_world_cameras: np.ndarray | None = None):
+        """``T_world_cameras`` (C, 4, 4): the cameras' poses, if not their nominal ones (e.g.
+        :func:`corrected_camera_poses` for a cloud moved by the cameras' corrections)."""
         from scipy.ndimage import minimum_filter
 
         self.cams = []
-        for cam in cameras:
+        for j, cam in enumerate(cameras):
             scale = min(1.0, width / cam.width)
             w, h = max(int(round(cam.width * scale)), 1), max(int(round(cam.height * scale)), 1)
-            T = cam.T_world_camera()
+            T = cam.T_world_camera() if T_world_cameras is None else np.asarray(T_world_cameras[j], np.float64)
             R, c = T[:3, :3], T[:3, 3]
             cx, cy = cam.principal_point
             K = (cam.fx * scale, cam.fy * scale, cx * scale, cy * scale)
@@ -232,6 +234,23 @@ def corrected_cloud(cloud_m: np.ndarray, normals: np.ndarray, camera_of_point: n
     return p, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def corrected_camera_poses(T_world_cameras: np.ndarray, corrections) -> np.ndarray:
+    """The cameras' poses (C, 4, 4) in the frame of the corrected cloud (:func:`corrected_cloud`):
+    each camera moved by its own correction, its centre ``c + w x (c - s) + t`` and its axes
+    rotated by ``w``. A cloud moved by the corrections is seen through from there, so the
+    free-space test must project it through these poses, not the nominal ones."""
+    from scipy.spatial.transform import Rotation
+
+    w, t, s = (np.asarray(a, np.float64) for a in corrections)
+    T = np.array(T_world_cameras, np.float64, copy=True)
+    if len(T) != len(w):
+        raise ValueError(f"{len(T)} cameras but {len(w)} corrections")
+    c = T[:, :3, 3]
+    T[:, :3, 3] = c + np.cross(w, c - s) + t
+    T[:, :3, :3] = Rotation.from_rotvec(w).as_matrix() @ T[:, :3, :3]
+    return T
+
+
 def signed_distance_to_cloud(x_m: np.ndarray, cloud_m: np.ndarray, normals: np.ndarray, plane_radius_m: float, tree=None,
                              k: int = 1):
     """Estimated signed distance (M,) from points (M, 3) to the surface seen as a cloud.
@@ -265,7 +284,8 @@ def pose_samples(cloud_m: np.ndarray, normals: np.ndarray, bounds_min_m, bounds_
     cameras' estimated calibration errors (see :func:`corrected_cloud`; needs
     ``camera_of_point``): the targets are made from the corrected cloud, so that the cameras
     agree where they see the same surface, and the returned points are in that frame too
-    (whoever corrects the points of each camera later must not correct these again)."""
+    (whoever corrects the points of each camera later must not correct these again); the
+    visibility test then looks from the cameras moved the same way (:func:`corrected_camera_poses`)."""
     from scipy.spatial import cKDTree
 
     lo, hi = np.asarray(bounds_min_m, float), np.asarray(bounds_max_m, float)
@@ -274,8 +294,11 @@ def pose_samples(cloud_m: np.ndarray, normals: np.ndarray, bounds_min_m, bounds_
         cloud_m, fitted, _ = denoise_along_rays(cloud_m, camera_of_point, Ts, cfg.denoise_k, cfg.denoise_clip)
         if cfg.fit_normals:
             normals = np.where(np.isfinite(fitted), fitted, normals)
+    T_cams = None
     if corrections is not None and camera_of_point is not None:
         cloud_m, normals = corrected_cloud(cloud_m, normals, camera_of_point, corrections)
+        if cameras:
+            T_cams = corrected_camera_poses(np.array([c.T_world_camera() for c in cameras]), corrections)
     n_pts = len(cloud_m)
     ks = rng.integers(0, n_pts, cfg.surface)
     surf = cloud_m[ks]
@@ -288,7 +311,7 @@ def pose_samples(cloud_m: np.ndarray, normals: np.ndarray, bounds_min_m, bounds_
     t = signed_distance_to_cloud(q, cloud_m, normals, cfg.plane_radius_m, tree, cfg.target_k)
     kind = np.full(len(q), KIND_TARGET, np.int8)
     if cfg.free_space and cameras:
-        free = _ZBuffers(cloud_m, cameras, cfg.zbuffer_width).seen_through(q, cfg.free_margin_m)
+        free = _ZBuffers(cloud_m, cameras, cfg.zbuffer_width, T_cams).seen_through(q, cfg.free_margin_m)
         t = np.where(free, np.abs(t), t)
         kind[~free & (np.abs(t) > cfg.unseen_band_m)] = KIND_BOUND
     cam = np.full(cfg.surface + len(q), -1, np.int8)
