@@ -182,3 +182,31 @@ def test_a_hand_rolled_about_its_own_downward_axis_with_two_fingers():
     assert est.observed.all()
     for j in range(4):
         assert np.degrees(np.arccos(np.clip(abs(est.axes[j] @ axes[j]), -1, 1))) < 3.0, (j, est.axes)
+
+
+def test_a_turret_symmetric_about_its_own_joint_gets_its_own_part(monkeypatch):
+    """A round turret (a cylinder about the waist axis, with a small tab) looks static in the
+    base's frame too: the greedy growth gives it to the base, and the waist's frame gets
+    whatever of the arm lies near the shoulder axis. The final assignment gives every point to
+    the frame holding it most still (ties to the frame farther from the base): the turret's
+    part sits on the turret, the arm's on the arm."""
+    from selfmodel.train import chain_init
+
+    rng = np.random.default_rng(5)
+    axes = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    points = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.2]])
+    tab = _box_points(rng, (0.04, 0.0, 0.14), (0.01, 0.01, 0.01), 40)
+    parts = [_box_points(rng, (0, 0, 0.05), (0.08, 0.06, 0.05), 400),
+             lambda r: np.concatenate([_cylinder_points(r, (0, 0, 0.15), (0, 0, 1), 0.03, 0.05, 260), tab]),
+             _box_points(rng, (0.12, 0, 0.2), (0.12, 0.02, 0.02), 400)]
+    q = rng.uniform([-2.5, -1.5], [2.5, 1.5], (600, 2))
+    clouds = _chain_clouds(rng, q, axes, points, parts)
+    est = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
+    assert est.parents.tolist() == [-1, 0]
+    turret = np.array([0.0, 0.0, 0.15])
+    assert np.linalg.norm(est.part_centres_m[1] - turret) < 0.02 and est.part_radii_m[1] < 0.06, est.part_centres_m
+    assert est.part_centres_m[2][0] > 0.08 and abs(est.part_centres_m[2][2] - 0.2) < 0.02
+    # the greedy growth alone leaves the turret's part elsewhere (the control)
+    monkeypatch.setattr(chain_init._Estimator, "assign_parts", lambda self: None)
+    greedy = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
+    assert np.linalg.norm(greedy.part_centres_m[1] - turret) > 0.02 or greedy.part_radii_m[1] > 0.06

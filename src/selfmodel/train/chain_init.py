@@ -43,10 +43,14 @@ occupied in at least ``static_fraction`` of the poses in that frame) are set asi
    are each refined, on a subsample of the points, by a coarse-to-fine search of the line's
    position across the axis and of its tilt, for the most concentrated voxel histogram; the
    best candidate is then refined on all the points that the undo makes more concentrated.
-4. **Parts.** The points explained in each frame give each part a centre and a radius, where
-   the part's shape network starts (a ball). A part that no point explains (a link that its
-   joint turns about its own axis of symmetry, such as a flange: that joint is invisible)
-   starts as an empty ball.
+4. **Parts.** With the tree complete, every point goes to the frame that holds it most still
+   (its voxel occupied in the most poses; frames within ``tie_margin`` of each other, as for a
+   shape symmetric about a joint's axis, give it to the one farther from the base). The
+   growth explained each part with what was static in its frame when the frame was added,
+   which is not always that part: a round turret looks static in the base's frame as well.
+   Each part's points give it a centre and a radius, where the part's shape network starts (a
+   ball). A part that no point explains (a link that its joint turns about its own axis of
+   symmetry, such as a flange: that joint is invisible) starts as an empty ball.
 
 Gradient descent then refines the axes, points and shapes together (the tree and the joint
 types stay as found).
@@ -704,6 +708,48 @@ class _Estimator:
                 changed = True
         return changed
 
+    def assign_parts(self) -> None:
+        """With the whole tree known, give every search point to the part whose frame holds it
+        most still (its voxel occupied in the most poses), and set each part's centre and radius
+        from its points. The greedy growth explains a part with whatever is static in its frame
+        when the frame is added, which is not always the part: a turret turned about its own
+        near-symmetric axis looks static in the base's frame (the base takes it, the turret's
+        frame gets only bits of the arm near the next axis), and the arm near a joint's axis
+        looks static in the frame before it. Where frames hold a point about equally still
+        (within ``tie_margin``: a shape symmetric about the joint's axis), the point goes to the
+        frame farthest from the base, the one that also moves it right where it is not
+        symmetric. Unobserved joints keep their empty parts."""
+        cfg, vox = self.cfg, self.vox
+        frames = [-1] + [j for j in self.found if self.observed[j]]
+        n = len(self.Xflat)
+        idx = np.arange(n)
+        occ = np.stack([vox.occupancy(self.frame_points(f, idx), self.pid) for f in frames])  # (F, n)
+        best = occ.max(0)
+        depth = np.array([self._depth(f) for f in frames])
+        tied = occ >= (1.0 - cfg.tie_margin) * best[None]
+        # among the tied frames, the deepest (then the later found, for a stable choice)
+        rank = np.where(tied, depth[:, None] * (len(frames) + 1) + np.arange(len(frames))[:, None], -1)
+        owner = rank.argmax(0)
+        static = best >= max(cfg.static_fraction * len(self.X), cfg.static_min_poses)
+        for i, f in enumerate(frames):
+            sel = static & (owner == i)
+            k = f + 1
+            if sel.sum() < 10:
+                par = self.parents[f] + 1 if f >= 0 else 0
+                self.centres[k] = self.centres[par] if f >= 0 else self.Xflat.mean(0)
+                self.radii[k] = 0.0
+                continue
+            pts = self.frame_points(f, np.flatnonzero(sel))
+            self.centres[k] = pts.mean(0)
+            self.radii[k] = float(np.sqrt(np.square(pts - self.centres[k]).sum(1).mean()))
+            self.explained[f] = np.flatnonzero(sel)
+
+    def _depth(self, f: int) -> int:
+        d = 0
+        while f >= 0:
+            f, d = int(self.parents[f]), d + 1
+        return d
+
     def result(self) -> ChainEstimate:
         return ChainEstimate(self.axes.copy(), self.points.copy(), self.centres.copy(), self.radii.copy(),
                              self.strength.copy(), self.parents.copy(), self.prismatic.copy(), self.observed.copy())
@@ -735,17 +781,20 @@ def estimate_chain(
     if cfg.structure == "chain":
         est = _Estimator(Y, Qc, X, Qs, cfg, seed)
         est.run_known(np.arange(dof) - 1, np.zeros(dof, bool))
+        est.assign_parts()
         return est.result()
     est = _Estimator(Y, Qc, X, Qs, cfg, seed)
     est.discover()
     first = est.result()
     if not est.reparent():
-        return first
+        est.assign_parts()
+        return est.result()
     # a joint moved to another parent: everything after it was estimated in a wrong frame, so the
     # whole tree is estimated once more with the parents known (started from the first lines)
     again = _Estimator(Y, Qc, X, Qs, cfg, seed)
     hints = {j: (first.axes[j], first.points_m[j]) for j in range(dof)}
     again.run_known(est.parents, first.prismatic, first.observed, hints)
+    again.assign_parts()
     return again.result()
 
 
