@@ -131,7 +131,11 @@ def test_calibration_accuracy_widens_the_bound_in_quadrature(box_arm_run, tmp_pa
     rebuild_evidence(run)
     d1, b1 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
     assert np.allclose(b0, b1, atol=1e-6)
-    near = np.abs(d1) < 0.045  # within the band the bound was calibrated in (5 cm here)
+    from selfmodel.train.samples import SampleConfig
+
+    # within the band the bound was calibrated in (5 cm here), and not deeper inside than the
+    # band of exact inside targets (deeper, the bound adds the depth beyond it)
+    near = (np.abs(d1) < 0.045) & (d1 > -SampleConfig().unseen_band_m)
     assert near.sum() > 20
     info = rebuild_evidence(run, EvidenceConfig(calibration_rot_deg=0.0, calibration_trans_m=0.003))
     _, b2 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)

@@ -13,6 +13,17 @@ is how much farther the nearest evidence is than the surface the model believes 
 where the model's nearby surface was observed, and large where it was never seen (then the
 surface there is the network's guess).
 
+The gap at ``x`` misses a surface the model invented next to observed ones: a crevice
+between two links that no camera looked into, filled by the belief. From a point inside the
+true body beside it, the nearest evidence (the crevice's rim) is nearer than the believed
+surface, so the gap is 0, though the believed surface itself was never seen. So the gap is
+also measured at the believed nearest surface point ``x - d n`` (``n`` the SDF's gradient):
+
+    gap(x, q) = max(E(x) - |d|, E(x - d n))
+
+(where the model's nearby surface was observed both are about 0). Runs calibrated before this
+(their evidence file says so) keep the first term alone.
+
 The bound is a function of that gap, calibrated like a conformal predictor on the validation
 poses (never trained on): their targets near the observed surface give residuals ``|sdf -
 target|``, binned by gap; the bound of a bin is the finite-sample 95% quantile of its
@@ -21,9 +32,14 @@ one with the gap (the surface can be anywhere up to the nearest evidence). The g
 nearest evidence of any part (far from the body, that is the observed surface the distance is
 to). Beyond the band the bound is calibrated in (5 cm for the wx200), training only asked the
 SDF to be at least that far, on the right side: there the bound is the one at gap 0 plus the
-excess beyond the band (so ``sdf - bound`` stays at the band's width less that bound). The validation
-targets themselves are noisy, which makes the bound conservative. Everything is in network
-units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to metres.
+excess beyond the band (so ``sdf - bound`` stays at the band's width less that bound). Inside
+the body, deeper than the band within which inside targets are exact distances (with the
+cameras known, :attr:`~selfmodel.train.samples.SampleConfig.unseen_band_m`: deeper, no camera
+saw through and training only asked the SDF to lie between the target and 0), the bound grows
+one for one with the depth beyond that band: how deep a point lies under a surface was never
+measured there. The validation targets themselves are noisy, which makes the bound
+conservative. Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel`
+converts to metres.
 
 What validation poses cannot show: they are seen by the same cameras as the training poses, so
 an error the cameras' calibration shares with both (the whole rig off by the same motion, and
@@ -76,16 +92,24 @@ class EvidenceConfig:
     calibration_trans_m: float | None = None
     """The cameras' calibration accuracy, translation (m, one standard deviation per axis);
     None: as for the rotation."""
+    surface_gap: bool = True
+    """Also measure the gap at the believed nearest surface point (see the module docstring);
+    False: at the query point only (the bound of earlier versions)."""
 
 
 class Evidence(torch.nn.Module):
     """Per part: a distance-to-evidence grid in the part's frame, and the calibrated bound."""
 
     def __init__(self, grids: list[torch.Tensor], lows: torch.Tensor, voxel: float, gap_edges: torch.Tensor,
-                 bound_values: torch.Tensor, systematic: float = 0.0, band: float = math.inf):
+                 bound_values: torch.Tensor, systematic: float = 0.0, band: float = math.inf,
+                 inside_band: float = math.inf, surface_gap: bool = False):
         super().__init__()
         self.systematic = float(systematic)
         self.band = float(band)
+        self.inside_band = float(inside_band)
+        """Depth (network units) beyond which the bound grows with the depth (inf: never)."""
+        self.surface_gap = bool(surface_gap)
+        """The gap is also measured at the believed nearest surface point (:func:`gap`)."""
         self.K = len(grids)
         shape = np.max([g.shape for g in grids], axis=0)
         padded = torch.full((self.K, 1, *map(int, shape)), float("inf"))
@@ -102,7 +126,8 @@ class Evidence(torch.nn.Module):
     def state(self) -> dict[str, torch.Tensor]:
         return {"grids": self.grids.half(), "lows": self.lows, "gap_edges": self.gap_edges,
                 "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel]),
-                "systematic": torch.tensor([self.systematic]), "band": torch.tensor([self.band])}
+                "systematic": torch.tensor([self.systematic]), "band": torch.tensor([self.band]),
+                "inside_band": torch.tensor([self.inside_band]), "surface_gap": torch.tensor([float(self.surface_gap)])}
 
     @classmethod
     def from_state(cls, t: dict[str, torch.Tensor]) -> "Evidence":
@@ -116,6 +141,9 @@ class Evidence(torch.nn.Module):
         ev.voxel = float(t["voxel"][0])
         ev.systematic = float(t["systematic"][0]) if "systematic" in t else 0.0
         ev.band = float(t["band"][0]) if "band" in t else math.inf
+        # files written before these existed: no depth rule, the gap at the query point only
+        ev.inside_band = float(t["inside_band"][0]) if "inside_band" in t else math.inf
+        ev.surface_gap = bool(t["surface_gap"][0] > 0.5) if "surface_gap" in t else False
         return ev
 
     # ----- queries --------------------------------------------------------------------------
@@ -141,8 +169,10 @@ class Evidence(torch.nn.Module):
     def bound(self, gap: torch.Tensor, sdf: torch.Tensor | None = None) -> torch.Tensor:
         """The calibrated bound (network units) for gaps (...). With the SDF: beyond the band
         it was calibrated in (where training only asked the SDF to be at least the band, on the
-        right side), the bound is the one at gap 0 plus how far beyond the band the point is."""
+        right side), the bound is the one at gap 0 plus how far beyond the band the point is;
+        inside deeper than :attr:`inside_band`, the bound plus the depth beyond it."""
         e, b = self.gap_edges.to(gap.dtype), self.bound_values.to(gap.dtype)
+        far = None
         if sdf is not None and math.isfinite(self.band):
             far = sdf.abs() > self.band
             gap = torch.where(far, torch.zeros_like(gap), gap)
@@ -152,9 +182,12 @@ class Evidence(torch.nn.Module):
         out = torch.where(beyond, b[-1] + (gap - e[-1]), out)
         if self.systematic > 0:
             out = torch.sqrt(out * out + self.systematic**2)
-        if sdf is not None and math.isfinite(self.band):
-            out = torch.where(far, out + (sdf.abs() - self.band), out)
-        return out
+        excess = torch.zeros_like(out)
+        if far is not None:
+            excess = torch.where(far, sdf.abs() - self.band, excess)
+        if sdf is not None and math.isfinite(self.inside_band):
+            excess = torch.where(sdf < 0, torch.maximum(excess, -sdf - self.inside_band), excess)
+        return out + excess
 
 
 def _part_frame(net, x: torch.Tensor, q: torch.Tensor):
@@ -170,23 +203,45 @@ def _part_frame(net, x: torch.Tensor, q: torch.Tensor):
 
 
 GAP_KIND = "nearest evidence of any part; beyond the band, the band's bound plus the excess"
-"""How :func:`gap` measures the distance to the evidence (stored with a run's bound)."""
+"""How :func:`gap` measures the distance to the evidence (stored with a run's bound), at the query point only."""
+GAP_KIND_SURFACE = ("nearest evidence of any part, at the query point and at the believed nearest surface point; "
+                    "beyond the band, the band's bound plus the excess; inside, deeper than the inside band, plus the depth beyond it")
+"""The same, with the gap also at the believed nearest surface point (``EvidenceConfig.surface_gap``)."""
+
+
+def _evidence_distance(evidence: Evidence, x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(B, N) distance from points x (B, N, 3) to the nearest evidence of any part, each part
+    posed by (R, t) (B, K, 3, 3), (B, K, 3)."""
+    x_all = torch.einsum("bkji,bnj->bkni", R, x) - torch.einsum("bkji,bkj->bki", R, t)[:, :, None]  # (B, K, N, 3)
+    B, K, N, _ = x_all.shape
+    e = torch.full(x.shape[:2], float("inf"), dtype=x.dtype, device=x.device)
+    for j in range(K):
+        pts = x_all[:, j].reshape(-1, 3)
+        e = torch.minimum(e, evidence.distance(pts, torch.full((len(pts),), j, dtype=torch.long, device=x.device)).view(B, N))
+    return e
 
 
 @torch.no_grad()
 def gap(net, evidence: Evidence, x: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(SDF, gap), both (B, N) network units, of points x (B, N, 3) at joints q (B, dof). The
     distance to the evidence is to the nearest observed point of any part (each in its own
-    frame): far from the body, that is the observed surface the distance itself is to."""
+    frame): far from the body, that is the observed surface the distance itself is to. With
+    ``evidence.surface_gap``, the gap is also measured at the believed nearest surface point
+    ``x - d n`` (module docstring)."""
     R, t = net.kinematic(q)
-    d = net.combine(net.part_sdf(x, R, t))
-    x_all = torch.einsum("bkji,bnj->bkni", R, x) - torch.einsum("bkji,bkj->bki", R, t)[:, :, None]  # (B, K, N, 3)
-    B, K, N, _ = x_all.shape
-    e = torch.full_like(d, float("inf"))
-    for j in range(K):
-        pts = x_all[:, j].reshape(-1, 3)
-        e = torch.minimum(e, evidence.distance(pts, torch.full((len(pts),), j, dtype=torch.long)).view(B, N))
-    return d, (e - d.abs()).clamp_min(0)
+    if evidence.surface_gap:
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            d = net.combine(net.part_sdf(xg, R, t))
+            (n,) = torch.autograd.grad(d.sum(), xg)
+        d = d.detach()
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    else:
+        d = net.combine(net.part_sdf(x, R, t))
+    g = (_evidence_distance(evidence, x, R, t) - d.abs()).clamp_min(0)
+    if evidence.surface_gap:
+        g = torch.maximum(g, _evidence_distance(evidence, x - d[..., None] * n, R, t))
+    return d, g
 
 
 @torch.no_grad()
@@ -256,11 +311,13 @@ def normal_quantile(coverage: float) -> float:
 
 @torch.no_grad()
 def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
-              q: np.ndarray, usable: np.ndarray, systematic: float = 0.0) -> tuple[Evidence, dict]:
+              q: np.ndarray, usable: np.ndarray, systematic: float = 0.0, inside_band: float = math.inf
+              ) -> tuple[Evidence, dict]:
     """The bound calibrated on validation samples x (P, S, 3) with targets t (P, S) at joints
     q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
-    within ``cfg.band`` of the observed surface)."""
-    ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1))
+    within ``cfg.band`` of the observed surface). ``inside_band``: the depth (network units)
+    to which training's inside targets were exact distances (module docstring)."""
+    ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap)
     res, gaps = [], []
     for s in range(len(x)):
         m = usable[s]
@@ -288,14 +345,16 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
             rank = min(int(math.ceil((len(ri) + 1) * cfg.coverage)) - 1, len(ri) - 1)
             values[i] = ri[rank]
         values = np.maximum.accumulate(values)
-    ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values))
+    ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap)
     info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
             "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g)).numpy())) if len(r) else float("nan")}
     ev.systematic = float(systematic)
     ev.band = float(cfg.band)
+    ev.inside_band = float(inside_band)
     info["systematic"] = float(systematic)
     info["band"] = float(cfg.band)
-    info["gap"] = GAP_KIND
+    info["inside_band"] = float(inside_band) if math.isfinite(inside_band) else None
+    info["gap"] = GAP_KIND_SURFACE if cfg.surface_gap else GAP_KIND
     return ev, info
 
 

@@ -641,7 +641,10 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
     lo_b, hi_b = ds.bounds_m
     sigma_m = systematic_sigma(ec, ds.manifest.get("rig"), (np.asarray(lo_b) + np.asarray(hi_b)) / 2)
     systematic = norm.distance_to_net(normal_quantile(ec.coverage) * sigma_m)
-    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable, systematic)
+    # with the cameras known (some samples only bounded), inside targets were exact only to the
+    # unseen band: deeper, the bound grows with the depth (see selfmodel.train.evidence)
+    inside_band = norm.distance_to_net(cfg.fast.samples.unseen_band_m) if (data_tr.kind == KIND_BOUND).any() else math.inf
+    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable, systematic, inside_band)
     save_tensors(RunFolder(out).evidence, ev.state())
     return {**info, "poses": int(len(pick)), "calibration_poses": int(len(val)), "units": "network",
             "systematic_sigma_m": sigma_m}
