@@ -65,3 +65,26 @@ def test_bound_coverage_split_outside_and_inside():
     assert m["bound_coverage_outside"] == pytest.approx(0.5) and m["bound_coverage_inside"] == pytest.approx(0.5)
     assert m["bound_safe_outside"] == pytest.approx(0.75)  # only the one predicted farther than it is breaks it
     assert m["bound_coverage"] == pytest.approx(0.5) and "bound_safe_outside" not in bound_metrics(np.abs(pred - true), bound, base, base)
+
+
+def test_sdf_error_points_come_from_the_outer_surface_above_the_floor(robot):
+    """The base's underside rests on the floor (no camera sees it, and the surface metrics skip
+    it): the SDF-error and bound points are drawn about the rest of the outer surface, each
+    within 5 cm of its surface sample along the normal."""
+    from selfmodel.errors import SelfModelError
+    from selfmodel.query.evaluate import FLOOR_CLEARANCE_M, sdf_error_points
+
+    oracle = OracleSelfModel(robot)
+    mesh = robot.posed_mesh(Q)
+    pts, tri = trimesh.sample.sample_surface(mesh, 20000, seed=1)
+    pts, nrm = np.asarray(pts), np.asarray(mesh.face_normals[tri])
+    outer = outer_surface(oracle, Q, pts)
+    assert (outer & (pts[:, 2] <= FLOOR_CLEARANCE_M)).sum() > 100  # the underside is outer surface
+    lo, hi = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0])
+    k, p = sdf_error_points(pts, nrm, outer, 5000, np.random.default_rng(0), lo, hi)
+    assert np.all(outer[k]) and np.all(pts[k, 2] > FLOOR_CLEARANCE_M)
+    off = p - pts[k]
+    assert np.all(np.linalg.norm(off, axis=1) <= 0.05 + 1e-9)
+    assert np.allclose(np.cross(off, nrm[k]), 0, atol=1e-9)  # along the normal
+    with pytest.raises(SelfModelError, match="above the floor"):
+        sdf_error_points(pts, nrm, outer & (pts[:, 2] <= FLOOR_CLEARANCE_M), 10, np.random.default_rng(0), lo, hi)

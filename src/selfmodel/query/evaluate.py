@@ -34,7 +34,9 @@ and the exact oracle itself is centimetres away from it (on the wx200 13% of the
 area lies more than 5 mm inside the body). A sample of the posed link meshes is on the outer
 surface when the exact SDF there is at least ``-EvalConfig.outer_tol_m`` (the oracle is
 accurate to about 0.25 mm on the wx200's outer surface). The surface metrics, the seen/unseen
-split and the points of the SDF error and of the bound are drawn from the outer surface;
+split and the points of the SDF error and of the bound are drawn from the outer surface
+above the floor (:data:`FLOOR_CLEARANCE_M`; before 2026-12-20 the SDF-error and bound points
+also came from the base's underside);
 ``chamfer_true`` keeps every face (comparable with earlier figures), ``chamfer_outer`` does not.
 
 :func:`structure_errors` scores a learned kinematic tree against the true one (joint types,
@@ -133,6 +135,20 @@ def oracle_reference(ds: Dataset, poses, resolution: int = 256, samples: int = 1
         rows.append(row)
     return {"poses": [int(i) for i in poses], "resolution": int(resolution),
             **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}}
+
+
+def sdf_error_points(true_points_m: np.ndarray, normals: np.ndarray, outer: np.ndarray, n: int, rng: np.random.Generator,
+                     bounds_min_m, bounds_max_m, reach_m: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """The points (n, 3) at which the SDF error and the bound are scored: samples of the outer
+    surface above the floor (``outer`` & z > :data:`FLOOR_CLEARANCE_M`), each moved along its
+    normal by a uniform offset within ``reach_m``, clipped to the scene bounds; and which
+    surface sample (n,) each came from."""
+    base = np.flatnonzero(np.asarray(outer, bool) & (np.asarray(true_points_m)[:, 2] > FLOOR_CLEARANCE_M))
+    if len(base) == 0:
+        raise SelfModelError("no sample of the true outer surface lies above the floor")
+    k = base[rng.integers(0, len(base), n)]
+    p = true_points_m[k] + normals[k] * rng.uniform(-reach_m, reach_m, n)[:, None]
+    return k, np.clip(p, bounds_min_m, bounds_max_m)
 
 
 def surface_metrics(model, q_rad: np.ndarray, true_points_m: np.ndarray, observed_m: np.ndarray,
@@ -340,10 +356,7 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
         row.update(surface_metrics(model, q, true_s[outer], obs))
         # SDF error against the exact oracle near the true (outer) surface
-        k = np.flatnonzero(outer)[rng.integers(0, int(outer.sum()), cfg.sdf_samples)]
-        offs = rng.uniform(-0.05, 0.05, cfg.sdf_samples)
-        p = true_s[k] + np.asarray(true.face_normals[tri[k]]) * offs[:, None]
-        p = np.clip(p, lo, hi)
+        k, p = sdf_error_points(true_s, np.asarray(true.face_normals[tri]), outer, cfg.sdf_samples, rng, lo, hi)
         with torch.no_grad():
             d_true = np.asarray(oracle.sdf(p, q))
             if model.has_bound:
@@ -423,4 +436,4 @@ def markdown_table(result: dict) -> str:
 
 
 __all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "oracle_reference", "outer_surface",
-           "structure_errors", "surface_metrics"]
+           "sdf_error_points", "structure_errors", "surface_metrics"]
