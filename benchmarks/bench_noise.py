@@ -113,8 +113,8 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]
-        from selfmodel.train.evidence import GAP_KIND
-        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") != GAP_KIND:
+        from selfmodel.train.evidence import GAP_KIND, GAP_KIND_SURFACE
+        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") not in (GAP_KIND, GAP_KIND_SURFACE):
             from selfmodel.train.loop import rebuild_evidence
 
             rebuild_evidence(outs[n], data=d)  # a run whose bound was made by an earlier version
@@ -192,8 +192,11 @@ def render(r: dict) -> str:
         "registration applied only to the query points (the previous version; `--fast.no-registered-targets`). The true surface is the outer surface of the true body: "
         f"{ref('inner_face_share', 100, '{:.0f}%')} of the link meshes' area lies inside the body (faces under the turret, "
         "link ends inside the next link), which no camera sees and the exact oracle itself is centimetres from; the "
-        "surface figures, the seen/unseen split and the SDF-error and bound points use the outer surface alone "
-        "(`selfmodel.query.evaluate`, module docstring).\n",
+        "surface figures, the seen/unseen split and the SDF-error and bound points use the outer surface above the "
+        "floor alone (the SDF-error and bound points also came from the base's underside, which rests on the floor, "
+        "before 2026-12-20; `selfmodel.query.evaluate`, module docstring). The bound measures its gap at the query "
+        "point and at the believed nearest surface point, and grows with the depth inside beyond 1 cm "
+        "(`selfmodel.train.evidence`).\n",
         "| Figure | " + " | ".join(names) + " | Target / reference |",
         "|---|" + "---|" * len(names) + "---|",
     ]
