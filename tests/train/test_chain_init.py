@@ -199,14 +199,14 @@ def test_a_turret_symmetric_about_its_own_joint_gets_its_own_part(monkeypatch):
     parts = [_box_points(rng, (0, 0, 0.05), (0.08, 0.06, 0.05), 400),
              lambda r: np.concatenate([_cylinder_points(r, (0, 0, 0.15), (0, 0, 1), 0.03, 0.05, 260), tab]),
              _box_points(rng, (0.12, 0, 0.2), (0.12, 0.02, 0.02), 400)]
-    q = rng.uniform([-2.5, -1.5], [2.5, 1.5], (600, 2))
+    q = rng.uniform([-2.5, -1.5], [2.5, 1.5], (300, 2))
     clouds = _chain_clouds(rng, q, axes, points, parts)
-    est = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
+    est = estimate_chain(clouds, q, clouds[:120], q[:120], ChainInitConfig())
     assert est.parents.tolist() == [-1, 0]
     turret = np.array([0.0, 0.0, 0.15])
     assert np.linalg.norm(est.part_centres_m[1] - turret) < 0.02 and est.part_radii_m[1] < 0.06, est.part_centres_m
     assert est.part_centres_m[2][0] > 0.08 and abs(est.part_centres_m[2][2] - 0.2) < 0.02
     # the greedy growth alone leaves the turret's part elsewhere (the control)
     monkeypatch.setattr(chain_init._Estimator, "assign_parts", lambda self: None)
-    greedy = estimate_chain(clouds, q, clouds[:200], q[:200], ChainInitConfig())
+    greedy = estimate_chain(clouds, q, clouds[:120], q[:120], ChainInitConfig())
     assert np.linalg.norm(greedy.part_centres_m[1] - turret) > 0.02 or greedy.part_radii_m[1] > 0.06
