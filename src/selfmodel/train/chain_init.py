@@ -389,15 +389,7 @@ class _Estimator:
         static = count >= max(cfg.static_fraction * len(self.X), cfg.static_min_poses, cfg.static_relative * level)
         keys = vk[static & ~self._moved_by_others(pairs, vk, count)]
         st = ok & np.isin(vox.keys(Xf), keys)
-        pts = Xf[st]
-        k = f + 1
-        if len(pts) < 10:
-            par = self.parents[f] + 1 if f >= 0 else 0
-            self.centres[k] = self.centres[par] if f >= 0 else self.X.reshape(-1, 3).mean(0)
-            self.radii[k] = 0.0
-        else:
-            self.centres[k] = pts.mean(0)
-            self.radii[k] = float(np.sqrt(np.square(pts - self.centres[k]).sum(1).mean()))
+        self._set_part(f, Xf[st])
         self.mask[st] = False
         self.explained[f] = np.flatnonzero(st.reshape(-1))
         for s in range(0, len(self.Y), 2048):
@@ -732,17 +724,22 @@ class _Estimator:
         owner = rank.argmax(0)
         static = best >= max(cfg.static_fraction * len(self.X), cfg.static_min_poses)
         for i, f in enumerate(frames):
-            sel = static & (owner == i)
-            k = f + 1
-            if sel.sum() < 10:
-                par = self.parents[f] + 1 if f >= 0 else 0
-                self.centres[k] = self.centres[par] if f >= 0 else self.Xflat.mean(0)
-                self.radii[k] = 0.0
-                continue
-            pts = self.frame_points(f, np.flatnonzero(sel))
-            self.centres[k] = pts.mean(0)
-            self.radii[k] = float(np.sqrt(np.square(pts - self.centres[k]).sum(1).mean()))
-            self.explained[f] = np.flatnonzero(sel)
+            sel = np.flatnonzero(static & (owner == i))
+            if self._set_part(f, self.frame_points(f, sel) if len(sel) >= 10 else np.zeros((0, 3))):
+                self.explained[f] = sel
+
+    def _set_part(self, f: int, pts: np.ndarray) -> bool:
+        """The centre and RMS radius of frame f's part from its points (f's frame, (M, 3)); with
+        fewer than 10, an empty part at its parent's centre (the base's: the cloud's mean).
+        Returns whether the part got points."""
+        k = f + 1
+        if len(pts) < 10:
+            self.centres[k] = self.centres[self.parents[f] + 1] if f >= 0 else self.Xflat.mean(0)
+            self.radii[k] = 0.0
+            return False
+        self.centres[k] = pts.mean(0)
+        self.radii[k] = float(np.sqrt(np.square(pts - self.centres[k]).sum(1).mean()))
+        return True
 
     def _depth(self, f: int) -> int:
         d = 0
