@@ -113,8 +113,8 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]
-        from selfmodel.train.evidence import GAP_KIND, GAP_KIND_SURFACE
-        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") not in (GAP_KIND, GAP_KIND_SURFACE):
+        from selfmodel.train.evidence import GAP_KIND_BANDS
+        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") != GAP_KIND_BANDS:
             from selfmodel.train.loop import rebuild_evidence
 
             rebuild_evidence(outs[n], data=d)  # a run whose bound was made by an earlier version
@@ -163,6 +163,10 @@ def render(r: dict) -> str:
          f"<= 3 mm on wx200 (target, clean); oracle {ref('surface_abs_sdf_p95', fmt='{:.1f}')}"),
         ("True outer surface > 5 mm from the belief", lambda n: pct(n, "surface_far_share"),
          f"<= 2% on wx200 (target, clean); oracle {ref('surface_far_share', 100, '{:.1f}%')}"),
+        ("The same without the faces in slots narrower than ~7 mm (no camera looks in; share of the surface in slots)",
+         lambda n: f"{pct(n, 'open_far_share')} ({pct(n, 'slot_share')})",
+         f"oracle {ref('open_far_share', 100, '{:.1f}%')}"),
+        ("p95 of |belief SDF| on the open surface (mm)", lambda n: cell(n, "open_abs_sdf_p95", fmt="{:.1f}"), "—"),
         ("True outer surface unseen by the pose (> 1 cm from its cloud)", lambda n: pct(n, "unseen_share"), "—"),
         ("|belief SDF| there / on the seen surface (mm)",
          lambda n: f"{cell(n, 'unseen_abs_sdf')} / {cell(n, 'seen_abs_sdf')}",
@@ -195,13 +199,16 @@ def render(r: dict) -> str:
         "surface figures, the seen/unseen split and the SDF-error and bound points use the outer surface above the "
         "floor alone (the SDF-error and bound points also came from the base's underside, which rests on the floor, "
         "before 2026-12-20; `selfmodel.query.evaluate`, module docstring). The bound measures its gap at the query "
-        "point and at the believed nearest surface point, and grows with the depth inside beyond 1 cm "
-        "(`selfmodel.train.evidence`).\n",
+        "point and at the believed nearest surface point, and grows with the depth inside beyond 1 cm; since "
+        "2026-12-20 it is calibrated per distance band and never below the gap (`selfmodel.train.evidence`). A face "
+        "in a slot (another face within about 7 mm in front of it, `selfmodel.query.evaluate.slot_surface`) is one no "
+        "camera looks into in any pose.\n",
         "| Figure | " + " | ".join(names) + " | Target / reference |",
         "|---|" + "---|" * len(names) + "---|",
     ]
     for title, f, ref in rows:
-        lines.append(f"| {title} | " + " | ".join(f(n) for n in names) + f" | {ref} |")
+        esc = title.replace("|", "\\|")  # a bar inside a cell would split it
+        lines.append(f"| {esc} | " + " | ".join(f(n) for n in names) + f" | {ref} |")
     lines.append("")
     for n in names:
         cams = V[n].get("cameras")

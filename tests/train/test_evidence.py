@@ -3,9 +3,10 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
-from selfmodel.train.evidence import Evidence, EvidenceConfig, build_evidence, gap
+from selfmodel.train.evidence import Evidence, EvidenceConfig, build_evidence, calibrate, gap
 
 
 class _Ball(torch.nn.Module):
@@ -87,3 +88,79 @@ def test_evidence_files_written_before_the_new_rules_keep_their_bound():
     old = Evidence.from_state({k: v for k, v in state.items() if k not in ("inside_band", "surface_gap")})
     assert not old.surface_gap and math.isinf(old.inside_band)
     assert math.isclose(float(old.bound(torch.zeros(1), torch.tensor([-0.3]))), 0.01, rel_tol=1e-6)
+    # before the distance bands and the gap floor: one band, and a gap within the table keeps its value
+    older = Evidence.from_state({k: v for k, v in state.items() if k not in ("dist_edges", "gap_floor")})
+    assert not older.gap_floor and older.bound_values.shape == (1, 1)
+    assert math.isclose(float(older.bound(torch.tensor([0.05]), torch.tensor([0.02]))), 0.01, rel_tol=1e-6)
+
+
+def test_the_bound_is_never_below_the_gap():
+    grids = [torch.zeros(2, 2, 2)]
+    kw = dict(band=0.5, gap_floor=True)
+    ev = Evidence(grids, torch.zeros(1, 3), 0.02, torch.tensor([0.0, 0.1]), torch.tensor([0.01]), **kw)
+    b = ev.bound(torch.tensor([0.0, 0.005, 0.05, 0.2]), torch.tensor([0.02, 0.02, 0.02, 0.02]))
+    # the table's value, or the gap where larger (also beyond the calibrated gaps, where without
+    # the floor the bound would be the last value plus the excess, 0.11)
+    assert torch.allclose(b, torch.tensor([0.01, 0.01, 0.05, 0.2]))
+    back = Evidence.from_state(ev.state())
+    ev.gap_floor = False
+    assert torch.allclose(ev.bound(torch.tensor([0.05, 0.2]), torch.tensor([0.02, 0.02])), torch.tensor([0.01, 0.11]))
+    assert back.gap_floor and torch.allclose(back.bound(torch.tensor([0.05]), torch.tensor([0.02])), torch.tensor([0.05]))
+
+
+def test_the_bound_is_calibrated_per_distance_band():
+    """Validation residuals that grow with the distance from the surface (as a learned SDF's
+    do) while most samples lie on it: calibrated on the gap alone, the bound covers the pooled
+    residuals but not those far out; per distance band it covers every band."""
+    net = _Ball((0.0, 0.0, -0.25), 0.3)
+    cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=4)
+    rng = np.random.default_rng(3)
+
+    def cap(*shape):  # unit normals of the ball's top cap
+        u = rng.normal(size=(*shape, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
+        return u / np.linalg.norm(u, axis=-1, keepdims=True)
+
+    # the cap observed: the evidence
+    grids, lows = build_evidence(net, np.array([0.0, 0.0, -0.25]) + 0.3 * cap(4, 2000), np.zeros((4, 1)), cfg)
+    P, S = 20, 3000
+    # 70% of the samples on the cap (|d| ~ 0), the rest up to 8 cm out along the normal
+    n = cap(P, S) * [0.3, 0.3, 1.0]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    off = np.where(rng.uniform(size=(P, S)) < 0.7, 0.0, rng.uniform(0.0, 0.08, (P, S)))
+    x = np.array([0.0, 0.0, -0.25]) + n * (0.3 + off)[..., None]
+    # the model's distance (off) is off the target by up to 20% of it, and by 0.2 mm on the surface
+    t = off * (1 + rng.uniform(-0.2, 0.2, (P, S))) + rng.uniform(-2e-4, 2e-4, (P, S))
+    q, usable = np.zeros((P, 1)), np.ones((P, S), bool)
+    x_t, t_t = x.astype(np.float32), t.astype(np.float32)
+    cover = {}
+    for name, bands in (("pooled", ()), ("banded", (0.2, 0.5))):
+        ev, info = calibrate(net, grids, lows, EvidenceConfig(**{**cfg.__dict__, "distance_bands": bands}), x_t, t_t, q, usable)
+        xs, qs = torch.as_tensor(x_t[0][None]), torch.zeros(1, 1)
+        d, g = gap(net, ev, xs, qs)
+        b = ev.bound(g, d)[0].numpy()
+        err = np.abs(d[0].numpy() - t_t[0])
+        outer = off[0] > 0.05
+        cover[name] = (float(np.mean(err <= b)), float(np.mean((err <= b)[outer])))
+        assert ev.bound_values.shape[0] == len(bands) + 1 and info["distance_edges"] == [pytest.approx(f * 0.1) for f in bands]
+    assert cover["pooled"][0] > 0.9 and cover["pooled"][1] < 0.8  # the far samples are under-covered
+    assert cover["banded"][0] > 0.9 and cover["banded"][1] > 0.9
+
+
+def test_the_gap_is_computed_within_the_band_only_and_is_the_same_there():
+    """Beyond the band the bound does not read the gap: gap() leaves it 0 there (and skips the
+    evidence and the normal); within the band it is the gap computed for every point."""
+    net = _Ball((0.0, 0.0, -0.25), 0.3)
+    cfg = EvidenceConfig(voxel=0.005, margin=0.1, min_poses=1)
+    grids, lows = _disk_evidence(net, cfg)
+    kw = dict(surface_gap=True)
+    everywhere = Evidence(grids, lows, cfg.voxel, torch.tensor([0.0, 0.001]), torch.tensor([0.002]), **kw)
+    banded = Evidence(grids, lows, cfg.voxel, torch.tensor([0.0, 0.001]), torch.tensor([0.002]), band=0.05, **kw)
+    x = torch.as_tensor(np.random.default_rng(5).uniform(-0.3, 0.3, (2, 400, 3)), dtype=torch.float32)
+    q = torch.zeros(2, 1)
+    d0, g0 = gap(net, everywhere, x, q)
+    d1, g1 = gap(net, banded, x, q)
+    near = d0.abs() <= 0.05
+    assert near.sum() > 20 and (~near).sum() > 20
+    assert torch.equal(d0, d1)
+    assert torch.allclose(g1[near], g0[near], atol=1e-6) and torch.all(g1[~near] == 0)
+    assert torch.allclose(banded.bound(g1, d1), banded.bound(g0, d0), atol=1e-6)

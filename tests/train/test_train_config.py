@@ -109,4 +109,4 @@ def test_rebuild_evidence_reads_a_run_written_flat(box_arm_run, tmp_path):
     _, b1 = LearnedSelfModel.load(run).sdf(p, [0.2], return_bound=True)
     assert np.allclose(b0, b1, atol=1e-6)
     tc = json.loads((run / "run.json").read_text())["train_config"]
-    assert "fast" not in tc and tc["evidence"] == asdict(EvidenceConfig())
+    assert "fast" not in tc and tc["evidence"] == json.loads(json.dumps(asdict(EvidenceConfig())))  # tuples as JSON lists

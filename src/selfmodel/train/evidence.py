@@ -24,11 +24,19 @@ also measured at the believed nearest surface point ``x - d n`` (``n`` the SDF's
 (where the model's nearby surface was observed both are about 0). Runs calibrated before this
 (their evidence file says so) keep the first term alone.
 
-The bound is a function of that gap, calibrated like a conformal predictor on the validation
-poses (never trained on): their targets near the observed surface give residuals ``|sdf -
-target|``, binned by gap; the bound of a bin is the finite-sample 95% quantile of its
-residuals, made non-decreasing in the gap; beyond the largest calibrated gap it grows one for
-one with the gap (the surface can be anywhere up to the nearest evidence). The gap takes the
+The bound is a function of that gap and of the distance ``|d|``, calibrated like a conformal
+predictor on the validation poses (never trained on): their targets near the observed surface
+give residuals ``|sdf - target|``, binned by distance band (:attr:`EvidenceConfig.distance_bands`)
+and by gap; the bound of a cell is the finite-sample 95% quantile of its residuals, made
+non-decreasing in the gap. The bands matter because the error grows with the distance from the
+surface while most validation samples lie on it: calibrated on the gap alone, the bound covered
+97% of the validation residuals but 77% of the true errors 1-2 cm from the clean wx200's body.
+The bound is never smaller than the gap itself (the true surface can be anywhere up to the
+nearest evidence, and validation poses, seen by the same cameras, hardly sample the large gaps:
+2% of their samples have a gap above 5 mm, against 13% of points about the true body); beyond
+the largest calibrated gap it grows one for one with the gap. Measured on the clean wx200 (10
+test poses, points within 5 cm of the true outer surface): coverage 88.1% with the gap alone,
+96.6% with both (mean bound 2.3 -> 3.8 mm). The gap takes the
 nearest evidence of any part (far from the body, that is the observed surface the distance is
 to). Beyond the band the bound is calibrated in (5 cm for the wx200), training only asked the
 SDF to be at least that far, on the right side: there the bound is the one at gap 0 plus the
@@ -95,6 +103,15 @@ class EvidenceConfig:
     surface_gap: bool = True
     """Also measure the gap at the believed nearest surface point (see the module docstring);
     False: at the query point only (the bound of earlier versions)."""
+    distance_bands: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4)
+    """Edges between the distance bands the bound is calibrated in, as fractions of ``band``
+    (0.05 of 5 cm is 2.5 mm); (): one band (the bound of earlier versions)."""
+    gap_floor: bool = True
+    """The bound is at least the gap (module docstring); False: only beyond the largest
+    calibrated gap (earlier versions)."""
+    min_cell: int = 50
+    """A (band, gap bin) cell with fewer validation residuals takes the bin's quantile over all
+    bands."""
 
 
 class Evidence(torch.nn.Module):
@@ -102,7 +119,8 @@ class Evidence(torch.nn.Module):
 
     def __init__(self, grids: list[torch.Tensor], lows: torch.Tensor, voxel: float, gap_edges: torch.Tensor,
                  bound_values: torch.Tensor, systematic: float = 0.0, band: float = math.inf,
-                 inside_band: float = math.inf, surface_gap: bool = False):
+                 inside_band: float = math.inf, surface_gap: bool = False, dist_edges: torch.Tensor | None = None,
+                 gap_floor: bool = False):
         super().__init__()
         self.systematic = float(systematic)
         self.band = float(band)
@@ -119,7 +137,11 @@ class Evidence(torch.nn.Module):
         self.register_buffer("grids", torch.nan_to_num(padded, posinf=float(voxel * max(shape))))
         self.register_buffer("lows", lows.float())
         self.register_buffer("gap_edges", gap_edges.float())
-        self.register_buffer("bound_values", bound_values.float())
+        # (bands, gap bins); one band when the bound was calibrated on the gap alone
+        self.register_buffer("bound_values", bound_values.float().reshape(-1, len(gap_edges) - 1))
+        self.register_buffer("dist_edges", (torch.tensor([0.0, math.inf]) if dist_edges is None else dist_edges).float())
+        self.gap_floor = bool(gap_floor)
+        """The bound is at least the gap (:class:`EvidenceConfig`)."""
         self.voxel = float(voxel)
 
     # ----- persistence ----------------------------------------------------------------------
@@ -127,7 +149,8 @@ class Evidence(torch.nn.Module):
         return {"grids": self.grids.half(), "lows": self.lows, "gap_edges": self.gap_edges,
                 "bound_values": self.bound_values, "voxel": torch.tensor([self.voxel]),
                 "systematic": torch.tensor([self.systematic]), "band": torch.tensor([self.band]),
-                "inside_band": torch.tensor([self.inside_band]), "surface_gap": torch.tensor([float(self.surface_gap)])}
+                "inside_band": torch.tensor([self.inside_band]), "surface_gap": torch.tensor([float(self.surface_gap)]),
+                "dist_edges": self.dist_edges, "gap_floor": torch.tensor([float(self.gap_floor)])}
 
     @classmethod
     def from_state(cls, t: dict[str, torch.Tensor]) -> "Evidence":
@@ -137,7 +160,10 @@ class Evidence(torch.nn.Module):
         ev.register_buffer("grids", t["grids"].float())
         ev.register_buffer("lows", t["lows"].float())
         ev.register_buffer("gap_edges", t["gap_edges"].float())
-        ev.register_buffer("bound_values", t["bound_values"].float())
+        ev.register_buffer("bound_values", t["bound_values"].float().reshape(-1, len(t["gap_edges"]) - 1))
+        # files written before the distance bands and the gap floor: one band, no floor
+        ev.register_buffer("dist_edges", t["dist_edges"].float() if "dist_edges" in t else torch.tensor([0.0, math.inf]))
+        ev.gap_floor = bool(t["gap_floor"][0] > 0.5) if "gap_floor" in t else False
         ev.voxel = float(t["voxel"][0])
         ev.systematic = float(t["systematic"][0]) if "systematic" in t else 0.0
         ev.band = float(t["band"][0]) if "band" in t else math.inf
@@ -167,19 +193,28 @@ class Evidence(torch.nn.Module):
         return out
 
     def bound(self, gap: torch.Tensor, sdf: torch.Tensor | None = None) -> torch.Tensor:
-        """The calibrated bound (network units) for gaps (...). With the SDF: beyond the band
-        it was calibrated in (where training only asked the SDF to be at least the band, on the
-        right side), the bound is the one at gap 0 plus how far beyond the band the point is;
-        inside deeper than :attr:`inside_band`, the bound plus the depth beyond it."""
+        """The calibrated bound (network units) for gaps (...) at points of predicted SDF
+        ``sdf`` (...; its distance band picks the calibration; without it, the largest band's
+        value). Beyond the band it was calibrated in (where training only asked the SDF to be
+        at least the band, on the right side), the bound is the one at gap 0 plus how far beyond
+        the band the point is; inside deeper than :attr:`inside_band`, the bound plus the depth
+        beyond it; never below the gap with :attr:`gap_floor`."""
         e, b = self.gap_edges.to(gap.dtype), self.bound_values.to(gap.dtype)
         far = None
         if sdf is not None and math.isfinite(self.band):
             far = sdf.abs() > self.band
             gap = torch.where(far, torch.zeros_like(gap), gap)
         i = torch.bucketize(gap.contiguous(), e[1:-1])
-        out = b[i]
+        if sdf is None:
+            b = b.max(dim=0).values
+            out, last = b[i], b[-1]
+        else:
+            j = torch.bucketize(sdf.abs().contiguous(), self.dist_edges.to(sdf.dtype)[1:-1], right=True)
+            out, last = b[j, i], b[j, -1]
         beyond = gap > e[-1]
-        out = torch.where(beyond, b[-1] + (gap - e[-1]), out)
+        out = torch.where(beyond, last + (gap - e[-1]), out)
+        if self.gap_floor:
+            out = torch.maximum(out, gap)
         if self.systematic > 0:
             out = torch.sqrt(out * out + self.systematic**2)
         excess = torch.zeros_like(out)
@@ -207,6 +242,9 @@ GAP_KIND = "nearest evidence of any part; beyond the band, the band's bound plus
 GAP_KIND_SURFACE = ("nearest evidence of any part, at the query point and at the believed nearest surface point; "
                     "beyond the band, the band's bound plus the excess; inside, deeper than the inside band, plus the depth beyond it")
 """The same, with the gap also at the believed nearest surface point (``EvidenceConfig.surface_gap``)."""
+GAP_KIND_BANDS = GAP_KIND_SURFACE + "; calibrated per distance band; never below the gap"
+"""The same, calibrated per distance band and never below the gap (``EvidenceConfig.distance_bands``,
+``gap_floor``; the default)."""
 
 
 def _evidence_distance(evidence: Evidence, x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -227,20 +265,27 @@ def gap(net, evidence: Evidence, x: torch.Tensor, q: torch.Tensor) -> tuple[torc
     distance to the evidence is to the nearest observed point of any part (each in its own
     frame): far from the body, that is the observed surface the distance itself is to. With
     ``evidence.surface_gap``, the gap is also measured at the believed nearest surface point
-    ``x - d n`` (module docstring)."""
+    ``x - d n`` (module docstring). Beyond the band the bound was calibrated in, the bound does
+    not read the gap (:meth:`Evidence.bound`), so it is 0 there and only the points within the
+    band pay for the evidence and the normal (a backward pass): a planner's obstacle points are
+    mostly far from the body."""
     R, t = net.kinematic(q)
+    d = net.combine(net.part_sdf(x, R, t))
+    g = torch.zeros_like(d)
+    near = d.abs() <= evidence.band if math.isfinite(evidence.band) else torch.ones_like(d, dtype=torch.bool)
+    b, i = near.nonzero(as_tuple=True)
+    if len(b) == 0:
+        return d, g
+    # the near points, one per row: (M, 1, 3) with their own states' part poses
+    xn, Rn, tn, dn = x[b, i][:, None], R[b], t[b], d[b, i][:, None]
+    gn = (_evidence_distance(evidence, xn, Rn, tn) - dn.abs()).clamp_min(0)
     if evidence.surface_gap:
         with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            d = net.combine(net.part_sdf(xg, R, t))
-            (n,) = torch.autograd.grad(d.sum(), xg)
-        d = d.detach()
+            xg = xn.detach().requires_grad_(True)
+            (n,) = torch.autograd.grad(net.combine(net.part_sdf(xg, Rn, tn)).sum(), xg)
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    else:
-        d = net.combine(net.part_sdf(x, R, t))
-    g = (_evidence_distance(evidence, x, R, t) - d.abs()).clamp_min(0)
-    if evidence.surface_gap:
-        g = torch.maximum(g, _evidence_distance(evidence, x - d[..., None] * n, R, t))
+        gn = torch.maximum(gn, _evidence_distance(evidence, xn - dn[..., None] * n, Rn, tn))
+    g[b, i] = gn[:, 0]
     return d, g
 
 
@@ -309,6 +354,25 @@ def normal_quantile(coverage: float) -> float:
     return float(norm.ppf(0.5 + coverage / 2.0))
 
 
+def _bin_quantiles(r: np.ndarray, b: np.ndarray, bins: int, coverage: float, fallback: np.ndarray | None,
+                   min_count: int) -> np.ndarray:
+    """Per gap bin (``b`` of each residual ``r``), the finite-sample ``coverage`` quantile of its
+    residuals, non-decreasing over the bins; a bin with fewer than ``min_count`` residuals takes
+    ``fallback``'s value (or, without one, the previous bin's; the first, the overall quantile)."""
+    values = np.zeros(bins)
+    for i in range(bins):
+        ri = np.sort(r[b == i])
+        if len(ri) < max(min_count, 1):
+            if fallback is not None:
+                values[i] = fallback[i]
+            else:
+                values[i] = values[i - 1] if i else (float(np.quantile(r, coverage)) if len(r) else 0.0)
+            continue
+        rank = min(int(math.ceil((len(ri) + 1) * coverage)) - 1, len(ri) - 1)
+        values[i] = ri[rank]
+    return np.maximum.accumulate(values)
+
+
 @torch.no_grad()
 def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
               q: np.ndarray, usable: np.ndarray, systematic: float = 0.0, inside_band: float = math.inf
@@ -317,8 +381,9 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
     within ``cfg.band`` of the observed surface). ``inside_band``: the depth (network units)
     to which training's inside targets were exact distances (module docstring)."""
-    ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap)
-    res, gaps = [], []
+    # the band set as queries will have it: beyond it, the gap is 0
+    ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap, band=cfg.band)
+    res, gaps, dists = [], [], []
     for s in range(len(x)):
         m = usable[s]
         if not m.any():
@@ -328,34 +393,37 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         d, g = gap(net, ev, xs, qs)
         res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy())
         gaps.append(g[0].numpy())
+        dists.append(d[0].abs().numpy())
     r = np.concatenate(res) if res else np.zeros(0)
     g = np.concatenate(gaps) if gaps else np.zeros(0)
+    a = np.concatenate(dists) if dists else np.zeros(0)
+    dist_edges = np.array([0.0, *sorted(f * cfg.band for f in cfg.distance_bands), math.inf])
     if len(r) < 50:
-        edges, values = np.array([0.0, 1e9]), np.array([1.0])  # nothing to calibrate on: no trust
+        # nothing to calibrate on: no trust
+        edges, values, dist_edges = np.array([0.0, 1e9]), np.ones((1, 1)), np.array([0.0, math.inf])
     else:
         qs = np.unique(np.quantile(g, np.linspace(0, 1, cfg.bins + 1)))
         edges = np.concatenate([[0.0], qs[1:-1], [max(float(g.max()), 1e-6)]]) if len(qs) > 2 else np.array([0.0, max(float(g.max()), 1e-6)])
         b = np.clip(np.searchsorted(edges[1:-1], g, side="left"), 0, len(edges) - 2)
-        values = np.zeros(len(edges) - 1)
-        for i in range(len(values)):
-            ri = np.sort(r[b == i])
-            if len(ri) == 0:
-                values[i] = values[i - 1] if i else float(np.quantile(r, cfg.coverage))
-                continue
-            rank = min(int(math.ceil((len(ri) + 1) * cfg.coverage)) - 1, len(ri) - 1)
-            values[i] = ri[rank]
-        values = np.maximum.accumulate(values)
-    ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap)
-    info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
-            "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g)).numpy())) if len(r) else float("nan")}
-    ev.systematic = float(systematic)
+        j = np.searchsorted(dist_edges[1:-1], a, side="right")
+        pooled = _bin_quantiles(r, b, len(edges) - 1, cfg.coverage, None, 0)
+        values = np.stack([_bin_quantiles(r[j == k], b[j == k], len(edges) - 1, cfg.coverage, pooled, cfg.min_cell)
+                           for k in range(len(dist_edges) - 1)])
+    ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap,
+                  dist_edges=torch.as_tensor(dist_edges), gap_floor=cfg.gap_floor)
     ev.band = float(cfg.band)
+    info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
+            "distance_edges": [float(v) for v in dist_edges[1:-1]], "gap_floor": bool(cfg.gap_floor),
+            "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g), torch.as_tensor(a)).numpy()))
+            if len(r) else float("nan")}
+    ev.systematic = float(systematic)
     ev.inside_band = float(inside_band)
     info["systematic"] = float(systematic)
     info["band"] = float(cfg.band)
     info["inside_band"] = float(inside_band) if math.isfinite(inside_band) else None
-    info["gap"] = GAP_KIND_SURFACE if cfg.surface_gap else GAP_KIND
+    info["gap"] = GAP_KIND if not cfg.surface_gap else (
+        GAP_KIND_BANDS if cfg.distance_bands and cfg.gap_floor else GAP_KIND_SURFACE)
     return ev, info
 
 
-__all__ = ["Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap"]
+__all__ = ["GAP_KIND_BANDS", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap"]
