@@ -351,7 +351,13 @@ def render(r: dict) -> str:
          f"<= {TARGETS['surface_abs_sdf_mm']:g} mm"),
         ("True surface above the floor > 5 mm from the belief; the oracle's",
          lambda n: f"{_num(S(n, 'fast', 'surface_far_share'), '{:.1f}%', 100)} ({_num(_get(R[n], 'oracle', 'surface_far_share'), '{:.1f}%', 100)})",
-         "—"),
+         "issue 10: <= 2% wx200, <= 5% kuka"),
+        ("The same without the faces in slots narrower than ~7 mm (no camera looks in); the share in slots",
+         lambda n: f"{_num(S(n, 'fast', 'open_far_share'), '{:.1f}%', 100)} ({_num(_get(R[n], 'oracle', 'slot_share'), '{:.1f}%', 100)})",
+         "'—': measured before this split existed"),
+        ("Mean |belief SDF| on the surface > 1 cm from the pose's cloud / within it (mm)",
+         lambda n: f"{_num(S(n, 'fast', 'unseen_abs_sdf'), '{:.1f}', 1e3)} / {_num(S(n, 'fast', 'seen_abs_sdf'), '{:.1f}', 1e3)}",
+         "issue 10: kuka unseen <= 6 mm"),
         ("Occupancy IoU", lambda n: _num(S(n, "fast", "iou"), "{:.3f}"), "oracle 1"),
         ("SDF queries per second (one pose, 200k uniform points)", lambda n: _num(P(n, "fast", "queries_per_s"), "{:.2f} M", 1e-6),
          f">= {TARGETS['queries_per_s'] / 1e6:g} M"),
@@ -395,7 +401,8 @@ def render(r: dict) -> str:
         "|---|" + "---|" * len(names) + "---|",
     ]
     for title, f, ref in rows:
-        lines.append(f"| {title} | " + " | ".join(f(n) for n in names) + f" | {ref} |")
+        esc = title.replace("|", "\\|")  # a bar inside a cell would split it
+        lines.append(f"| {esc} | " + " | ".join(f(n) for n in names) + f" | {ref} |")
     lines.append("")
     notes = []
     for n in names:

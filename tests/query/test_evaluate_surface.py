@@ -88,3 +88,47 @@ def test_sdf_error_points_come_from_the_outer_surface_above_the_floor(robot):
     assert np.allclose(np.cross(off, nrm[k]), 0, atol=1e-9)  # along the normal
     with pytest.raises(SelfModelError, match="above the floor"):
         sdf_error_points(pts, nrm, outer & (pts[:, 2] <= FLOOR_CLEARANCE_M), 10, np.random.default_rng(0), lo, hi)
+
+
+class _TwoBoxes:
+    """Exact SDF of two 4 cm cubes side by side along x with a gap ``w`` between them (a
+    slot), computed by trimesh from the meshes (an independent path from the mask's)."""
+
+    def __init__(self, w):
+        a = trimesh.creation.box((0.04, 0.04, 0.04))
+        b = a.copy()
+        a.apply_translation((-0.02 - w / 2, 0, 0.1))
+        b.apply_translation((0.02 + w / 2, 0, 0.1))
+        self.meshes = (a, b)
+
+    def sdf(self, p, q):
+        # trimesh: positive inside
+        return -np.max([trimesh.proximity.signed_distance(m, np.asarray(p)) for m in self.meshes], axis=0)
+
+
+def test_faces_of_a_narrow_slot_are_told_apart_from_the_open_surface():
+    from selfmodel.query.evaluate import slot_surface
+
+    for w, expect_slot in ((0.004, True), (0.03, False)):
+        body = _TwoBoxes(w)
+        a = body.meshes[0]
+        pts, tri = trimesh.sample.sample_surface(a, 3000, seed=1)
+        n = np.asarray(a.face_normals[tri])
+        facing = n[:, 0] > 0.99  # the face towards the other box
+        slot = slot_surface(body, None, np.asarray(pts), n)
+        # the facing face is a slot only when the gap is narrow; the other faces are open
+        # (but for their rims within 2-3 mm of the gap's edge)
+        assert (slot[facing].mean() > 0.8) == expect_slot
+        away = ~facing & (np.asarray(pts)[:, 0] < -0.01 - w / 2)
+        assert slot[away].mean() < 0.02
+        # the surface metrics split: a "belief" that fills the slot is far there, exact elsewhere
+        class Filled:
+            def sdf(self, p, q):
+                filled = trimesh.creation.box((0.08 + w, 0.04, 0.04))
+                filled.apply_translation((0, 0, 0.1))
+                return -trimesh.proximity.signed_distance(filled, np.asarray(p))
+
+        m = surface_metrics(Filled(), None, np.asarray(pts), np.asarray(pts), slot=slot)
+        if expect_slot:
+            assert m["open_far_share"] < 0.01 < m["surface_far_share"]
+            assert m["slot_far_share"] > 0.2 and m["slot_share"] == pytest.approx(slot.mean())

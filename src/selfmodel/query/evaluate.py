@@ -20,7 +20,10 @@ the metrics without a meshing floor (:func:`surface_metrics`): ``surface_abs_sdf
 SDF| at samples of the true body's outer surface above the floor), ``surface_abs_sdf_p95``,
 ``surface_far_share`` (share of those samples where |belief SDF| > 5 mm), ``unseen_share`` (share
 farther than 1 cm from that pose's observed cloud), ``seen_abs_sdf`` and ``unseen_abs_sdf`` (the
-mean |belief SDF| on each part of the split); for a model with an error bound
+mean |belief SDF| on each part of the split); the same on the *open* surface alone, without the
+faces in slots narrower than about 7 mm that no camera looks into (:data:`SLOT_CLEARANCE_M`:
+``open_far_share``, ``open_abs_sdf``, ``open_abs_sdf_p95``, ``open_unseen_abs_sdf``; ``slot_share``,
+``slot_far_share``); for a model with an error bound
 (:func:`bound_metrics`, over the SDF-error points): ``bound_coverage`` (share with |true -
 predicted| <= bound), ``bound_mean`` (m), and both for the seen and the unseen surface
 (``bound_coverage_seen``, ``bound_mean_unseen``, ...), outside and inside the true body
@@ -100,6 +103,23 @@ FLOOR_CLEARANCE_M = 0.002
 """True-surface samples lower than this lie on the floor (the base's underside): no camera can
 see them, and no metric counts them."""
 
+SLOT_PROBE_M = 0.005
+SLOT_CLEARANCE_M = 0.002
+"""A true-surface sample lies in a *slot* when the exact SDF :data:`SLOT_PROBE_M` out along its
+normal is below this: another face lies within about 7 mm in front of it (the faces between two
+links that meet at a joint, a turret's underside over the base). No camera looks into a slot that
+narrow from a metre or more away, in any pose, so no observation can show its faces; the
+surface metrics are also reported on the *open* surface alone (``open_*``) beside the whole."""
+
+
+def slot_surface(oracle, q_rad: np.ndarray, points_m: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Which true-surface samples (N,) lie in a slot (:data:`SLOT_CLEARANCE_M`), from the exact
+    oracle and the samples' outward normals (N, 3); a diagnostic split, never seen by a model."""
+    p = np.asarray(points_m, float) + SLOT_PROBE_M * np.asarray(normals, float)
+    with torch.no_grad():
+        c = np.asarray(oracle.sdf(p, q_rad), dtype=np.float64).reshape(-1)
+    return c < SLOT_CLEARANCE_M
+
 
 def outer_surface(oracle, q_rad: np.ndarray, points_m: np.ndarray, tol_m: float = 0.001) -> np.ndarray:
     """Which samples (N,) of the posed link meshes lie on the true body's outer surface (the
@@ -126,12 +146,15 @@ def oracle_reference(ds: Dataset, poses, resolution: int = 256, samples: int = 1
         mesh = model_mesh(oracle, q, resolution)
         row = {"mesh_seconds": time.perf_counter() - t}
         pred = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=2 * s)[0])
-        true = np.asarray(trimesh.sample.sample_surface(ds.robot.posed_mesh(q), samples, seed=2 * s + 1)[0])
+        posed = ds.robot.posed_mesh(q)
+        true, tri = trimesh.sample.sample_surface(posed, samples, seed=2 * s + 1)
+        true = np.asarray(true)
         outer = outer_surface(oracle, q, true, tol_m)
         row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred, true)
         row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred, true[outer])
         row["inner_face_share"] = float(1.0 - outer.mean())
-        row.update(surface_metrics(oracle, q, true[outer], ds[int(i)].points_m))
+        slot = slot_surface(oracle, q, true[outer], np.asarray(posed.face_normals[tri[outer]]))
+        row.update(surface_metrics(oracle, q, true[outer], ds[int(i)].points_m, slot=slot))
         rows.append(row)
     return {"poses": [int(i) for i in poses], "resolution": int(resolution),
             **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}}
@@ -152,25 +175,41 @@ def sdf_error_points(true_points_m: np.ndarray, normals: np.ndarray, outer: np.n
 
 
 def surface_metrics(model, q_rad: np.ndarray, true_points_m: np.ndarray, observed_m: np.ndarray,
-                    far_m: float = 0.005, unseen_m: float = 0.01) -> dict:
+                    far_m: float = 0.005, unseen_m: float = 0.01, slot: np.ndarray | None = None) -> dict:
     """Metrics of a belief at samples of the true surface, with no meshing (and so no meshing
     floor): |belief SDF| there (mean, p95, share above ``far_m``), split into the surface the
-    pose's own cloud shows (within ``unseen_m`` of an observed point) and the rest."""
+    pose's own cloud shows (within ``unseen_m`` of an observed point) and the rest. With ``slot``
+    (N,) (:func:`slot_surface`), the same on the open surface alone (``open_*``), the share of
+    the samples in slots (``slot_share``) and the far share there (``slot_far_share``)."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(true_points_m, float)
-    pts = pts[pts[:, 2] > FLOOR_CLEARANCE_M]
+    above = pts[:, 2] > FLOOR_CLEARANCE_M
+    pts = pts[above]
     with torch.no_grad():
         d = np.abs(np.asarray(model.sdf(pts, q_rad), dtype=np.float64).reshape(-1))
     unseen = cKDTree(observed_m).query(pts, workers=-1)[0] > unseen_m
-    return {
+    nan = float("nan")
+    out = {
         "surface_abs_sdf": float(d.mean()),
         "surface_abs_sdf_p95": float(np.percentile(d, 95)),
         "surface_far_share": float((d > far_m).mean()),
         "unseen_share": float(unseen.mean()),
-        "seen_abs_sdf": float(d[~unseen].mean()) if (~unseen).any() else float("nan"),
-        "unseen_abs_sdf": float(d[unseen].mean()) if unseen.any() else float("nan"),
+        "seen_abs_sdf": float(d[~unseen].mean()) if (~unseen).any() else nan,
+        "unseen_abs_sdf": float(d[unseen].mean()) if unseen.any() else nan,
     }
+    if slot is not None:
+        sl = np.asarray(slot, bool)[above]
+        op = ~sl
+        out.update({
+            "slot_share": float(sl.mean()),
+            "slot_far_share": float((d[sl] > far_m).mean()) if sl.any() else nan,
+            "open_abs_sdf": float(d[op].mean()) if op.any() else nan,
+            "open_abs_sdf_p95": float(np.percentile(d[op], 95)) if op.any() else nan,
+            "open_far_share": float((d[op] > far_m).mean()) if op.any() else nan,
+            "open_unseen_abs_sdf": float(d[op & unseen].mean()) if (op & unseen).any() else nan,
+        })
+    return out
 
 
 def bound_metrics(err_m: np.ndarray, bound_m: np.ndarray, base_points_m: np.ndarray, observed_m: np.ndarray,
@@ -354,7 +393,8 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         row["nn_chamfer_obs"] = chamfer_l1(nn_pts, obs)[0]
         row["random_chamfer_true"] = chamfer_l1(rnd_pts, true_s)[0]
         row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
-        row.update(surface_metrics(model, q, true_s[outer], obs))
+        row.update(surface_metrics(model, q, true_s[outer], obs,
+                                   slot=slot_surface(oracle, q, true_s[outer], np.asarray(true.face_normals[tri[outer]]))))
         # SDF error against the exact oracle near the true (outer) surface
         k, p = sdf_error_points(true_s, np.asarray(true.face_normals[tri]), outer, cfg.sdf_samples, rng, lo, hi)
         with torch.no_grad():
@@ -419,7 +459,10 @@ def markdown_table(result: dict) -> str:
         f"{mm('surface_abs_sdf')} mm (p95 {mm('surface_abs_sdf_p95')} mm); "
         f"{100 * s['surface_far_share']['mean']:.1f}% farther than 5 mm from the belief. "
         f"{100 * s['unseen_share']['mean']:.1f}% of that surface is more than 1 cm from the pose's own cloud: "
-        f"|belief SDF| {mm('unseen_abs_sdf')} mm there, {mm('seen_abs_sdf')} mm on the seen surface.",
+        f"|belief SDF| {mm('unseen_abs_sdf')} mm there, {mm('seen_abs_sdf')} mm on the seen surface."
+        + (f" Without the {100 * s['slot_share']['mean']:.1f}% of it in slots narrower than ~7 mm (between links; no "
+           f"camera looks in): {100 * s['open_far_share']['mean']:.1f}% farther than 5 mm, p95 "
+           f"{mm('open_abs_sdf_p95')} mm." if "open_far_share" in s else ""),
         "",
     ]
     if "bound_coverage" in s:
@@ -436,4 +479,4 @@ def markdown_table(result: dict) -> str:
 
 
 __all__ = ["EvalConfig", "bound_metrics", "chamfer_l1", "evaluate", "markdown_table", "oracle_reference", "outer_surface",
-           "sdf_error_points", "structure_errors", "surface_metrics"]
+           "sdf_error_points", "slot_surface", "structure_errors", "surface_metrics"]
