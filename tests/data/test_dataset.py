@@ -12,7 +12,7 @@ import pytest
 from conftest import small_rig
 from selfmodel.data import Dataset, make_split, read_ply
 from selfmodel.data.collect_job import collect_dataset
-from selfmodel.data.format import list_shards
+from selfmodel.data.format import MANIFEST, list_shards
 from selfmodel.errors import SelfModelError
 
 
@@ -90,6 +90,21 @@ def test_resume_extends_and_rejects_other_settings(tmp_path, wx200):
     np.testing.assert_array_equal(ds.gather("points_m", range(13)), full.gather("points_m", range(13)))
     with pytest.raises(SelfModelError, match="different seed"):
         _collect(out, wx200, 20, seed=3, resume=True)
+
+
+def test_resume_accepts_the_same_urdf_elsewhere_and_rejects_another(tmp_path, wx200):
+    """A dataset collected by another install of the package (its built-in URDF at another
+    path, the same file) resumes; a URDF with other content does not."""
+    out = tmp_path / "d"
+    _collect(out, wx200, 5, seed=2)
+    man = json.loads((out / MANIFEST).read_text())
+    man["robot"]["urdf_path"] = "/elsewhere/site-packages/selfmodel/robots/assets/wx200.urdf"
+    (out / MANIFEST).write_text(json.dumps(man))
+    assert len(_collect(out, wx200, 8, seed=2, resume=True)) == 8
+    man["urdf_sha256"] = "0" * 64
+    (out / MANIFEST).write_text(json.dumps(man))
+    with pytest.raises(SelfModelError, match="different urdf_sha256"):
+        _collect(out, wx200, 10, seed=2, resume=True)
 
 
 def test_resume_after_a_kill(tmp_path, small_rig_json):

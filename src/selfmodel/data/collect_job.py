@@ -121,10 +121,16 @@ _COMPARED = ("format", "version", "source", "robot", "urdf_sha256", "rig", "poin
 _DEFAULTS = {"damage": {"kind": "intact"}}  # datasets made before a field existed
 
 
+def _where_free(k: str, v):
+    """The robot's entry without the URDF's path: the same file moved (another install of the
+    package, a copied project) is the same robot, and its content is compared by its hash."""
+    return {a: b for a, b in v.items() if a != "urdf_path"} if k == "robot" and isinstance(v, dict) else v
+
+
 def check_compatible(old: dict, new: dict, out: Path) -> None:
     new = json.loads(json.dumps(new))  # tuples -> lists, as stored
     for k in _COMPARED:
-        if old.get(k, _DEFAULTS.get(k)) != new.get(k, _DEFAULTS.get(k)):
+        if _where_free(k, old.get(k, _DEFAULTS.get(k))) != _where_free(k, new.get(k, _DEFAULTS.get(k))):
             raise SelfModelError(
                 f"cannot resume {out}: it was made with a different {k} "
                 f"(stored {_short(old.get(k))}, asked {_short(new.get(k))})"
