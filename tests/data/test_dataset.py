@@ -101,6 +101,12 @@ def test_resume_accepts_the_same_urdf_elsewhere_and_rejects_another(tmp_path, wx
     man["robot"]["urdf_path"] = "/elsewhere/site-packages/selfmodel/robots/assets/wx200.urdf"
     (out / MANIFEST).write_text(json.dumps(man))
     assert len(_collect(out, wx200, 8, seed=2, resume=True)) == 8
+    # the stored path stays, and a resume that adds nothing leaves dataset.json as it was
+    before = (out / MANIFEST).read_bytes()
+    assert json.loads(before)["robot"]["urdf_path"].startswith("/elsewhere/")
+    _collect(out, wx200, 8, seed=2, resume=True)
+    assert (out / MANIFEST).read_bytes() == before
+    man = json.loads(before)
     man["urdf_sha256"] = "0" * 64
     (out / MANIFEST).write_text(json.dumps(man))
     with pytest.raises(SelfModelError, match="different urdf_sha256"):

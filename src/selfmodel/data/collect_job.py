@@ -283,6 +283,9 @@ def collect_dataset(
     if resumed:
         old = read_manifest(out)
         check_compatible(old, manifest, out)
+        # the stored robot entry as it was (its URDF's path may be another install's): a resume
+        # that adds nothing leaves dataset.json as it was, and the runs trained on it keep it
+        manifest["robot"] = old["robot"]
         clean_temporary(out)
     manifest["target_poses"] = max(int(poses), covered(out)) if resumed else int(poses)
     _write_json(out / MANIFEST, manifest)
