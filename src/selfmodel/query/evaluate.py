@@ -417,20 +417,23 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
         row["iou"] = float(np.logical_and(occ_t, occ_m).sum() / union) if union else float("nan")
         rows.append(row)
     metrics = [k for k in rows[0] if k not in ("pose", "nn_pose", "random_pose")]
-    summary = {
-        m: {
-            "mean": float(np.nanmean([r[m] for r in rows])),
-            "std": float(np.nanstd([r[m] for r in rows])),
-            "median": float(np.nanmedian([r[m] for r in rows])),
-        }
-        for m in metrics
-    }
+    summary = {m: _stats([r[m] for r in rows]) for m in metrics}
     result = {"run": str(run_dir), "dataset": str(ds.path), "split": cfg.split, "poses": idx.tolist(),
               "config": asdict(cfg), "per_pose": rows, "summary": summary,
               "preset": model.preset, "train_status": model.record.raw["status"]}
     atomic_write_json(RunFolder(run_dir).eval_json, result)
     atomic_write_bytes(RunFolder(run_dir).eval_md, markdown_table(result).encode())
     return result
+
+
+def _stats(values: list[float]) -> dict:
+    """Mean, std and median over the poses, ignoring NaN (a figure a pose has no sample for, such
+    as the far share in slots of a body without slots); NaN when no pose has it."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return {"mean": float("nan"), "std": float("nan"), "median": float("nan")}
+    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v))}
 
 
 def markdown_table(result: dict) -> str:
