@@ -34,9 +34,9 @@ surface while most validation samples lie on it: calibrated on the gap alone, th
 The bound is never smaller than the gap itself (the true surface can be anywhere up to the
 nearest evidence, and validation poses, seen by the same cameras, hardly sample the large gaps:
 2% of their samples have a gap above 5 mm, against 13% of points about the true body); beyond
-the largest calibrated gap it grows one for one with the gap. Measured on the clean wx200 (10
-test poses, points within 5 cm of the true outer surface): coverage 88.1% with the gap alone,
-96.6% with both (mean bound 2.3 -> 3.8 mm). The gap takes the
+the largest calibrated gap it grows one for one with the gap. Measured on the clean wx200
+(`make bench` Noise, 10 test poses, points within 5 cm of the true outer surface): coverage
+88.0% with the gap alone, 97.0% with both (mean bound 2.3 -> 4.4 mm). The gap takes the
 nearest evidence of any part (far from the body, that is the observed surface the distance is
 to). Beyond the band the bound is calibrated in (5 cm for the wx200), training only asked the
 SDF to be at least that far, on the right side: there the bound is the one at gap 0 plus the
@@ -410,8 +410,7 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         values = np.stack([_bin_quantiles(r[j == k], b[j == k], len(edges) - 1, cfg.coverage, pooled, cfg.min_cell)
                            for k in range(len(dist_edges) - 1)])
     ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap,
-                  dist_edges=torch.as_tensor(dist_edges), gap_floor=cfg.gap_floor)
-    ev.band = float(cfg.band)
+                  band=cfg.band, dist_edges=torch.as_tensor(dist_edges), gap_floor=cfg.gap_floor)
     info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
             "distance_edges": [float(v) for v in dist_edges[1:-1]], "gap_floor": bool(cfg.gap_floor),
             "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g), torch.as_tensor(a)).numpy()))
