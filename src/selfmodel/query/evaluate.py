@@ -129,6 +129,31 @@ def outer_surface(oracle, q_rad: np.ndarray, points_m: np.ndarray, tol_m: float 
     return d >= -float(tol_m)
 
 
+def _mesh_scores(model, oracle, robot, q, observed_m: np.ndarray, resolution: int, samples: int, seed: int,
+                 tol_m: float) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray, object]:
+    """``model`` meshed at ``q`` and scored against the true mesh the same way for a belief and
+    for the oracle: the mesh time, Chamfer-L1 to every link face and to the outer surface,
+    ``inner_face_share`` and :func:`surface_metrics` on the outer surface (its slots marked).
+    Samples of the belief's mesh use ``seed``, of the true mesh ``seed + 1``. Returns (row, the
+    belief's samples, the true samples, their faces, the outer mask, the posed true mesh)."""
+    import trimesh
+
+    t = time.perf_counter()
+    mesh = model_mesh(model, q, resolution)
+    row = {"mesh_seconds": time.perf_counter() - t}
+    pred = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=seed)[0])
+    posed = robot.posed_mesh(q)
+    true, tri = trimesh.sample.sample_surface(posed, samples, seed=seed + 1)
+    true = np.asarray(true)
+    outer = outer_surface(oracle, q, true, tol_m)
+    row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred, true)
+    row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred, true[outer])
+    row["inner_face_share"] = float(1.0 - outer.mean())
+    slot = slot_surface(oracle, q, true[outer], np.asarray(posed.face_normals[tri[outer]]))
+    row.update(surface_metrics(model, q, true[outer], observed_m, slot=slot))
+    return row, pred, true, tri, outer, posed
+
+
 def oracle_reference(ds: Dataset, poses, resolution: int = 256, samples: int = 100_000,
                      tol_m: float = 0.001) -> dict:
     """What the exact oracle itself scores on the metrics :func:`evaluate` reports, on poses of
@@ -136,26 +161,11 @@ def oracle_reference(ds: Dataset, poses, resolution: int = 256, samples: int = 1
     face (``chamfer_true``, with accuracy and completeness) and to the outer surface
     (``chamfer_outer``), ``inner_face_share``, and :func:`surface_metrics` (0 up to the oracle's
     own accuracy: the reference beside every model's figure)."""
-    import trimesh
-
     oracle = OracleSelfModel(ds.robot)
     rows = []
     for s, i in enumerate(poses):
-        q = ds[int(i)].joints_rad
-        t = time.perf_counter()
-        mesh = model_mesh(oracle, q, resolution)
-        row = {"mesh_seconds": time.perf_counter() - t}
-        pred = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=2 * s)[0])
-        posed = ds.robot.posed_mesh(q)
-        true, tri = trimesh.sample.sample_surface(posed, samples, seed=2 * s + 1)
-        true = np.asarray(true)
-        outer = outer_surface(oracle, q, true, tol_m)
-        row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred, true)
-        row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred, true[outer])
-        row["inner_face_share"] = float(1.0 - outer.mean())
-        slot = slot_surface(oracle, q, true[outer], np.asarray(posed.face_normals[tri[outer]]))
-        row.update(surface_metrics(oracle, q, true[outer], ds[int(i)].points_m, slot=slot))
-        rows.append(row)
+        pose = ds[int(i)]
+        rows.append(_mesh_scores(oracle, oracle, ds.robot, pose.joints_rad, pose.points_m, resolution, samples, 2 * s, tol_m)[0])
     return {"poses": [int(i) for i in poses], "resolution": int(resolution),
             **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}}
 
@@ -343,7 +353,6 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
     that dataset at another place, after a move; another dataset is refused, see
     :meth:`selfmodel.run.RunRecord.dataset_folder`); ``progress``: a bar on stderr. Writes
     RUN/eval.json and eval.md."""
-    import trimesh
     from tqdm import tqdm
 
     run_dir = Path(run_dir)
@@ -371,30 +380,19 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, cfg: EvalConfi
     for i in tqdm(idx, desc="eval", unit="pose", disable=not progress, file=sys.stderr):
         pose = ds[int(i)]
         q = pose.joints_rad
-        t0 = time.perf_counter()
-        mesh = model_mesh(model, q, cfg.resolution)
-        t_mesh = time.perf_counter() - t0
-        true = robot.posed_mesh(q)
         s = int(rng.integers(1 << 31))
-        pred_s = np.asarray(trimesh.sample.sample_surface(mesh, cfg.chamfer_samples, seed=s)[0])
-        true_s, tri = trimesh.sample.sample_surface(true, cfg.chamfer_samples, seed=s + 1)
-        true_s = np.asarray(true_s)
-        outer = outer_surface(oracle, q, true_s, cfg.outer_tol_m)
         obs = pose.points_m
+        scores, pred_s, true_s, tri, outer, true = _mesh_scores(model, oracle, robot, q, obs, cfg.resolution,
+                                                                cfg.chamfer_samples, s, cfg.outer_tol_m)
         nn = int(train_idx[np.argmin(np.linalg.norm(q_train - q, axis=1))])
         rnd = int(train_idx[rng.integers(len(train_idx))])
         nn_pts, rnd_pts = ds[nn].points_m, ds[rnd].points_m
-        row = {"pose": int(i), "mesh_seconds": t_mesh, "nn_pose": nn, "random_pose": rnd}
-        row["chamfer_true"], row["accuracy_true"], row["completeness_true"] = chamfer_l1(pred_s, true_s)
-        row["chamfer_outer"], row["accuracy_outer"], row["completeness_outer"] = chamfer_l1(pred_s, true_s[outer])
-        row["inner_face_share"] = float(1.0 - outer.mean())
+        row = {"pose": int(i), "nn_pose": nn, "random_pose": rnd, **scores}
         row["chamfer_obs"] = chamfer_l1(pred_s, obs)[0]
         row["nn_chamfer_true"] = chamfer_l1(nn_pts, true_s)[0]
         row["nn_chamfer_obs"] = chamfer_l1(nn_pts, obs)[0]
         row["random_chamfer_true"] = chamfer_l1(rnd_pts, true_s)[0]
         row["random_chamfer_obs"] = chamfer_l1(rnd_pts, obs)[0]
-        row.update(surface_metrics(model, q, true_s[outer], obs,
-                                   slot=slot_surface(oracle, q, true_s[outer], np.asarray(true.face_normals[tri[outer]]))))
         # SDF error against the exact oracle near the true (outer) surface
         k, p = sdf_error_points(true_s, np.asarray(true.face_normals[tri]), outer, cfg.sdf_samples, rng, lo, hi)
         with torch.no_grad():
