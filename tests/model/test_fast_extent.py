@@ -40,3 +40,24 @@ def test_weights_saved_before_the_cap_load_uncapped(box_arm_run):
     net = build_model(m.preset, m.normalizer, m.record.model_config)
     net.load_state_dict(state)
     assert torch.isinf(net.shapes.max_radius).all()
+
+
+def test_dense_and_selected_paths_agree_in_values_and_gradients(box_arm_run, monkeypatch):
+    """Few points go through every part's network at once (weight 0 where a residual does not
+    act); many through per-part selections: the same SDF and the same gradients either way."""
+    m = LearnedSelfModel.load(box_arm_run)
+    shapes = m.net.shapes
+    rng = np.random.default_rng(1)
+    lo, hi = m.bounds_m
+    p = torch.as_tensor(m.normalizer.points_to_net(rng.uniform(lo, hi, (300, 3))), dtype=torch.float32)
+    x_part = p[None].repeat(shapes.parts, 1, 1).requires_grad_(True)
+    outs = []
+    for rows in (0, 10 ** 9):  # selections only, dense only
+        monkeypatch.setattr(type(shapes), "DENSE_ROWS", rows)
+        d = shapes(x_part)
+        (g,) = torch.autograd.grad(d.sum(), x_part)
+        outs.append((d.detach(), g))
+    (d0, g0), (d1, g1) = outs
+    near = (x_part.detach() - shapes.bound_center).norm(dim=-1) - shapes.radius() < 2 * m.net.cfg.residual_reach
+    assert near.any() and (~near).any()  # both kinds of point are in the test
+    assert torch.allclose(d0, d1, atol=1e-5) and torch.allclose(g0, g1, atol=1e-4)

@@ -282,6 +282,19 @@ class PartShapes(nn.Module):
             return ball
         return ball.index_add(0, idx, w.index_select(0, idx) * self._mlp(k, x.index_select(0, idx)))
 
+    DENSE_ROWS = 4096
+    """At most this many (part, point) pairs are computed densely (all parts at all points)."""
+
+    def _dense_mlp(self, x_part: torch.Tensor) -> torch.Tensor:
+        """Every part's residual at its points (K, M, 3) -> (K, M), batched over the parts."""
+        h = self.features(x_part)
+        n = len(self.weights)
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
+            if i < n - 1:
+                h = torch.nn.functional.silu(h)
+        return h.squeeze(-1).float()
+
     def forward(self, x_part: torch.Tensor) -> torch.Tensor:
         """Part-frame points (K, M, 3) -> SDF (K, M) of each part at its own points.
 
@@ -292,15 +305,14 @@ class PartShapes(nn.Module):
         ball = (x_part - self.bound_center).norm(dim=-1) - self.radius()
         reach = self.cfg.residual_reach
         if reach <= 0:
-            h = self.features(x_part)
-            n = len(self.weights)
-            for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-                h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
-                if i < n - 1:
-                    h = torch.nn.functional.silu(h)
-            return ball + h.squeeze(-1).float()
+            return ball + self._dense_mlp(x_part)
         t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
         w = t * t * (3.0 - 2.0 * t)
+        if x_part.shape[0] * x_part.shape[1] <= self.DENSE_ROWS:
+            # few points (a touch search, a planner's check): every part's network at every
+            # point in one batched pass costs less than the per-part selections; the weight is
+            # 0 where a part's residual does not act, so the values and gradients are the same
+            return ball + w * self._dense_mlp(x_part)
         out = []
         for k in range(self.parts):
             idx = (ball[k] < 2.0 * reach).nonzero().squeeze(1)
