@@ -59,3 +59,54 @@ def test_bad_options_and_missing_ee(oracle):
         touch_any(oracle, (0.2, 0, 0.2), -1.0)
     with pytest.raises(SelfModelError):
         touch_ee(oracle, (0.2, 0, 0.2), 0.02, ee=None)
+
+
+def test_pruned_pooled_search_keeps_every_start_and_its_best(wx200, oracle):
+    """Starts chosen from a larger pool, pruned to a few after some steps: every start still
+    answers (its best joints), the answer is the best one, and it touches."""
+    gt = GroundTruth(wx200)
+    t = make_tasks(wx200, 1, seed=5, kind="any")[0]
+    opt = TouchOptions(starts=16, pool=64, keep=4, prune_after=2, iterations=60)
+    res = touch_any(oracle, t.center_m, t.radius_m, opt)
+    assert res.candidates_q_rad.shape == (16, wx200.dof)
+    assert res.status == "touched" and abs(gt.sphere_distance(res.q_rad, t.center_m, t.radius_m)[0]) < 0.003
+    np.testing.assert_allclose(res.candidates_q_rad[0], res.q_rad)
+    with pytest.raises(SelfModelError):
+        TouchOptions(keep=-1)
+    with pytest.raises(SelfModelError):
+        TouchOptions(newton_m=float("nan"))
+
+
+def test_newton_step_reaches_the_ee_tolerance_in_fewer_steps(wx200, oracle):
+    """Touch-EE: the Gauss-Newton step on the EE distance gets below the early-stop distance in
+    fewer Adam steps than Adam alone (which circles the last millimetres)."""
+    its = {}
+    for newton in (0.0, 0.02):
+        n = []
+        for t in make_tasks(wx200, 3, seed=11, kind="ee"):
+            res = touch_ee(oracle, t.center_m, t.radius_m, ee=oracle.ee_position,
+                           options=TouchOptions(starts=16, newton_m=newton, early_stop_m=1e-3, early_stop_count=4))
+            assert res.status == "touched"
+            n.append(res.iterations)
+        its[newton] = sum(n)
+    assert its[0.02] < its[0.0], its
+
+
+def test_feasible_test_sees_the_starts_within_tolerance_first(wx200, oracle):
+    """The final feasibility test runs on the starts within the tolerance when one of them
+    passes; all starts are tested when none does."""
+    t = make_tasks(wx200, 1, seed=11, kind="ee")[0]
+    seen = []
+
+    def accept_all(q):
+        seen.append(len(q))
+        return np.ones(len(q), bool)
+
+    opt = TouchOptions(starts=16, early_stop_m=0.0)
+    res = touch_ee(oracle, t.center_m, t.radius_m, ee=oracle.ee_position, options=opt, feasible=accept_all)
+    near = int((np.abs(res.candidates_predicted_m) <= opt.tolerance_m).sum())
+    assert res.status == "touched" and 0 < near < 16 and seen == [near] and res.feasible_starts == near
+    seen.clear()
+    res = touch_ee(oracle, t.center_m, t.radius_m, ee=oracle.ee_position, options=opt,
+                   feasible=lambda q: (seen.append(len(q)), np.zeros(len(q), bool))[1])
+    assert res.status == "unreachable" and seen == [near, 16 - near] and res.feasible_starts == 0

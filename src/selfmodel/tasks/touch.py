@@ -1,8 +1,9 @@
 """Touch a sphere: batched gradient descent on the joint angles through a self-model.
 
 The paper's tasks 1 and 3 ("touch a 3D sphere with any part of the body", "... with the end
-effector"). From ``starts`` initial joint sets at once (the home pose and seeded uniform draws
-within the joint limits) Adam descends on the joints of
+effector"). From ``starts`` initial joint sets at once (the lowest objective of ``pool`` joint
+sets: the home pose and seeded uniform draws within the joint limits) Adam descends on the
+joints of
 
     L(q) = lambda_EE * | ||E(q) - c|| - r |
            + lambda_SDF * ( (|min_p f(T_p, q)| + |f(c, q) - r|) / 2 + mean_p relu(-f(T_p, q)) )
@@ -16,11 +17,14 @@ between the body and the ball: it catches an edge poking between the sample poin
 paper minimizes the plain sum of ``f`` over the sphere points; that sum keeps falling as the
 body pushes into the sphere, so we use the touching form.) The EE term is the distance from
 the predicted EE point to the sphere's surface. Touch-any is ``lambda_EE = 0, lambda_SDF = 1``.
-After every step the joints are clamped to the joint limits (the paper clamps to [-pi, pi]).
-The learning rate decays on a cosine from ``lr`` to ``lr / 50``; the loop stops early once the
-best start's predicted distance is below ``early_stop_m`` (with ``feasible``: once one of the
-eight best starts that close passes the test; with ``early_stop_count`` n > 1, once n starts are
-that close and pass).
+After every step the joints are clamped to the joint limits (the paper clamps to [-pi, pi]);
+with an EE term, a start whose EE point is near the sphere's surface also takes a Gauss-Newton
+step on that distance (``newton_m``).
+The learning rate decays on a cosine from ``lr`` to ``lr / 50``; after ``prune_after`` steps only
+the ``keep`` starts with the lowest objective so far go on descending (the others keep the best
+joints they reached); the loop stops early once the best start's predicted distance is below
+``early_stop_m`` (with ``feasible``: once one of the eight best starts that close passes the test;
+with ``early_stop_count`` n > 1, once n starts are that close and pass).
 
 Every start keeps the best joints it visited. The answer is the start with the lowest objective (touch-EE: the lowest predicted EE distance;
 on the wx200 the EE point is the centre of the palm, so the fingers straddle a touched sphere
@@ -52,7 +56,10 @@ class TouchOptions:
     """Settings of the joint-space descent."""
 
     starts: int = 64
-    """Initial joint sets optimized at once (the home pose and seeded uniform draws)."""
+    """Initial joint sets optimized at once: the ones with the lowest objective of ``pool``."""
+    pool: int = 256
+    """Joint sets drawn (the home pose and seeded uniform draws) and scored once, without
+    gradients, to choose the ``starts`` (a pool no larger than ``starts``: all of them start)."""
     iterations: int = 150
     """Adam steps at most (the paper: 500)."""
     lr: float = 0.05
@@ -62,15 +69,29 @@ class TouchOptions:
     tolerance_m: float = 0.005
     """Predicted distance above which the answer is reported 'unreachable'."""
     early_stop_m: float = 2e-4
-    """Stop once the best start's predicted distance is below this (checked every 10 steps); 0: never."""
+    """Stop once the best start's predicted distance is below this (checked after every step;
+    the ``feasible`` test only when the set of close starts has changed); 0: never."""
     early_stop_count: int = 1
     """... once this many starts are that close (and, with ``feasible``, pass the test): the
     avoid task asks for several, as goals for its planner."""
+    newton_m: float = 0.02
+    """Touch-EE: a start whose predicted EE point is within this of the sphere's surface also
+    takes, after each Adam step, the smallest joint step that zeroes that distance to first
+    order (Gauss-Newton on the one residual); Adam alone circles the last millimetres. 0: never."""
+    keep: int = 16
+    """After ``prune_after`` steps only this many starts (those with the lowest objective so
+    far; at least twice ``early_stop_count``) go on descending; 0: all of them to the end."""
+    prune_after: int = 5
+    """Steps every start descends before the pruning to ``keep``."""
     seed: int = 0
     """Seed of the initial joint sets."""
 
     def __post_init__(self) -> None:
-        for name in ("starts", "iterations", "points", "early_stop_count"):
+        for name in ("keep", "prune_after"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise SelfModelError(f"touch option {name} must be an integer >= 0; got {v!r}")
+        for name in ("starts", "pool", "iterations", "points", "early_stop_count"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise SelfModelError(f"touch option {name} must be a positive integer; got {v!r}")
@@ -78,6 +99,8 @@ class TouchOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise SelfModelError(f"touch option {name} must be a positive number; got {v!r}")
+        if not (isinstance(self.newton_m, (int, float)) and math.isfinite(self.newton_m) and self.newton_m >= 0):
+            raise SelfModelError(f"touch option newton_m must be >= 0; got {self.newton_m!r}")
         if not (math.isfinite(self.early_stop_m) and self.early_stop_m >= 0):
             raise SelfModelError(f"touch option early_stop_m must be >= 0; got {self.early_stop_m!r}")
 
@@ -102,7 +125,8 @@ class TouchResult:
     starts: int
     """Initial joint sets."""
     feasible_starts: int = -1
-    """Starts the ``feasible`` test accepted at the end (-1: no test)."""
+    """Starts the ``feasible`` test accepted at the end (-1: no test). Only the starts within
+    the tolerance are tested when one of them passes; the untested count as not accepted."""
     lambda_ee: float = 0.0
     lambda_sdf: float = 1.0
     candidates_q_rad: np.ndarray | None = field(default=None, repr=False)
@@ -110,7 +134,8 @@ class TouchResult:
     candidates_predicted_m: np.ndarray | None = field(default=None, repr=False)
     """(starts,) their predicted distances."""
     candidates_feasible: np.ndarray | None = field(default=None, repr=False)
-    """(starts,) bool: whether ``feasible`` accepted each (all True without a test)."""
+    """(starts,) bool: whether ``feasible`` accepted each (all True without a test; False for
+    a start outside the tolerance that was not tested, see :attr:`feasible_starts`)."""
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -131,6 +156,22 @@ def initial_joints(lower: np.ndarray, upper: np.ndarray, n: int, seed: int) -> n
 def _body_term(d: torch.Tensor, d_center: torch.Tensor, r: float) -> torch.Tensor:
     """SDF (B, P) at the sphere points and (B,) at its centre -> (B,) touching error."""
     return 0.5 * (d.amin(dim=1).abs() + (d_center - r).abs()) + torch.relu(-d).mean(dim=1)
+
+
+def _newton_ee(q: torch.Tensor, ee, c: torch.Tensor, r: float, within_m: float, lo: torch.Tensor, hi: torch.Tensor) -> None:
+    """In place: the starts whose predicted EE point is within ``within_m`` of the sphere's
+    surface take the least-norm joint step that zeroes ``rho = |E(q) - c| - r`` to first order,
+    ``dq = -rho g / |g|^2`` (g the gradient of rho), clamped to the limits."""
+    with torch.enable_grad():
+        qq = q.detach().requires_grad_(True)
+        rho = (ee(qq).to(q.dtype) - c).norm(dim=-1) - r
+        (g,) = torch.autograd.grad(rho.sum(), qq)
+    with torch.no_grad():
+        gg = (g * g).sum(-1)
+        ok = (rho.abs() < within_m) & (gg > 1e-12) & torch.isfinite(rho)
+        step = torch.where(ok.unsqueeze(-1), -(rho / gg.clamp_min(1e-12)).unsqueeze(-1) * g, torch.zeros_like(g))
+        q.add_(step)
+        q.copy_(torch.maximum(torch.minimum(q, hi), lo))
 
 
 def touch(
@@ -178,8 +219,7 @@ def touch(
     pts = torch.as_tensor(np.concatenate([c[None], sphere_surface_points(c, r, o.points)]), dtype=dtype, device=dev)
     c_t = torch.as_tensor(c, dtype=dtype, device=dev)
     lo_t, hi_t = torch.as_tensor(lo, dtype=dtype, device=dev), torch.as_tensor(hi, dtype=dtype, device=dev)
-    q = torch.as_tensor(initial_joints(lo, hi, o.starts, o.seed), dtype=dtype, device=dev).requires_grad_(True)
-    opt = torch.optim.Adam([q], lr=o.lr)
+    q0 = torch.as_tensor(initial_joints(lo, hi, max(o.pool, o.starts), o.seed), dtype=dtype, device=dev)
 
     def objective(qq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,) objective and (B,) predicted distance."""
@@ -200,11 +240,24 @@ def touch(
     def rank_key(L: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
         return pred.abs() if lambda_ee > 0 else L
 
-    # every start keeps the best joints it has visited (Adam may step away from a minimum)
-    best_q = q.detach().clone()
+    if len(q0) > o.starts:  # the starts: the lowest objective of the pool (the home pose first on ties)
+        with torch.no_grad():
+            Lp, pp = objective(q0)
+            kp = rank_key(Lp, pp)
+            kp = torch.where(torch.isfinite(kp), kp, torch.full_like(kp, float("inf")))
+            q0 = q0[torch.argsort(kp, stable=True)[: o.starts]]
+    q = q0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([q], lr=o.lr)
+    # every start keeps the best joints it has visited (Adam may step away from a minimum);
+    # ``active`` are the starts still descending (all of them until the pruning)
+    best_q = q0.clone()
     best_key = torch.full((o.starts,), float("inf"), dtype=dtype, device=dev)
     best_L = torch.full_like(best_key, float("inf"))
     best_pred = torch.full_like(best_key, float("inf"))
+    active = torch.arange(o.starts, device=dev)
+    need = o.early_stop_count
+    keep = max(o.keep, 2 * need) if o.keep > 0 else o.starts
+    tested: tuple | None = None  # the close starts the feasible test last saw
     it = 0
     for it in range(1, o.iterations + 2):
         L, pred = objective(q)
@@ -212,15 +265,15 @@ def touch(
             raise SelfModelError("the self-model returned NaN or infinity during the search (corrupted model?)")
         with torch.no_grad():
             key = rank_key(L, pred)
-            better = key < best_key
-            best_q[better], best_key[better] = q.detach()[better], key[better]
-            best_L[better], best_pred[better] = L.detach()[better], pred.detach()[better]
+            better = key < best_key[active]
+            idx = active[better]
+            best_q[idx], best_key[idx] = q.detach()[better], key[better]
+            best_L[idx], best_pred[idx] = L.detach()[better], pred.detach()[better]
         if it > o.iterations:
             it -= 1
             break
-        if o.early_stop_m > 0 and it % 10 == 0:
+        if o.early_stop_m > 0:
             with torch.no_grad():
-                need = o.early_stop_count
                 if feasible is None:
                     if need == 1 and float(best_pred[torch.argmin(best_key)].abs()) < o.early_stop_m:
                         break
@@ -229,8 +282,10 @@ def touch(
                 else:  # the few best that are close enough, if (need of) them pass the test
                     close = torch.nonzero(best_pred.abs() < o.early_stop_m).flatten()
                     close = close[torch.argsort(best_key[close])][: max(8, 2 * need)].cpu().numpy()
-                    if len(close) >= need and int(np.asarray(feasible(np.clip(best_q.cpu().double().numpy()[close], lo, hi))).sum()) >= need:
-                        break
+                    if len(close) >= need and tuple(close) != tested:
+                        tested = tuple(close)
+                        if int(np.asarray(feasible(np.clip(best_q.cpu().double().numpy()[close], lo, hi))).sum()) >= need:
+                            break
         for g in opt.param_groups:
             g["lr"] = o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations)))
         opt.zero_grad(set_to_none=True)
@@ -238,6 +293,19 @@ def touch(
         opt.step()
         with torch.no_grad():
             q.copy_(torch.maximum(torch.minimum(q, hi_t), lo_t))
+        if lambda_ee > 0 and o.newton_m > 0:
+            _newton_ee(q, ee, c_t, r, o.newton_m, lo_t, hi_t)
+        if it == o.prune_after and keep < len(active):
+            # descend on with the starts that are best so far, each with its Adam moments
+            with torch.no_grad():
+                sel = torch.argsort(best_key[active], stable=True)[:keep]
+                state = opt.state[q]
+                active = active[sel]
+                q = q.detach()[sel].clone().requires_grad_(True)
+                lr = opt.param_groups[0]["lr"]
+                opt = torch.optim.Adam([q], lr=lr)
+                opt.state[q] = {"step": state["step"].clone(), "exp_avg": state["exp_avg"][sel].clone(),
+                                "exp_avg_sq": state["exp_avg_sq"][sel].clone()}
     q, L, pred = best_q, best_L, best_pred
     # in float64 within the limits: a float32 model's clamp can round past a limit (by 1e-8),
     # and a goal a hair outside its box is no goal for the planner
@@ -251,7 +319,14 @@ def touch(
     # touch-EE answers are ranked by the predicted EE distance (the task's figure), touch-any by L
     order_key = np.abs(pred_np) if lambda_ee > 0 else L_np.copy()
     if feasible is not None:
-        ok = np.asarray(feasible(q_np), dtype=bool)
+        # the starts within the tolerance are tested first; the others only when none of those
+        # passes (an answer outside the tolerance is 'unreachable' whichever it is)
+        near = np.abs(pred_np) <= o.tolerance_m
+        ok = np.zeros(len(q_np), dtype=bool)
+        if near.any():
+            ok[near] = np.asarray(feasible(q_np[near]), dtype=bool)
+        if not ok.any() and (~near).any():
+            ok[~near] = np.asarray(feasible(q_np[~near]), dtype=bool)
         n_feasible = int(ok.sum())
         order_key = np.where(ok, order_key, order_key + 1e6)
     order = np.argsort(order_key, kind="stable")
