@@ -323,6 +323,42 @@ class PartShapes(nn.Module):
             out.append(ball[k].index_add(0, idx, w[k].index_select(0, idx) * res))
         return torch.stack(out)
 
+    def posed(self, x_world: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """World points (B, N, 3), part poses (rotations (B, K, 3, 3), translations (B, K, 3))
+        -> (B, K, N): every part's SDF at the points, as :meth:`forward` gives it at the points
+        brought into each part's frame, ``x_k = R_k^T (x - t_k)``.
+
+        The balls are measured in the world (``|x_k - c_k| = |x - (t_k + R_k c_k)|``: the poses
+        are rigid), so only the points within a part's residual reach are brought into its
+        frame and through its network; most points of a query far from most parts never are."""
+        B, N, _ = x_world.shape
+        K = self.parts
+        reach = self.cfg.residual_reach
+        if reach <= 0 or B * N * K <= self.DENSE_ROWS:
+            x_part = torch.einsum("bkji,bknj->bkni", R, x_world.unsqueeze(1) - t.unsqueeze(2))
+            return self(x_part.permute(1, 0, 2, 3).reshape(K, B * N, 3)).reshape(K, B, N).permute(1, 0, 2)
+        c_world = t + torch.einsum("bkij,kj->bki", R, self.bound_center[:, 0].to(R.dtype))  # (B, K, 3)
+        ball = torch.cdist(c_world, x_world, compute_mode="donot_use_mm_for_euclid_dist")
+        ball = ball - self.radius().to(ball.dtype)  # (B, K, N)
+        x_flat = x_world.reshape(B * N, 3)
+        out = []
+        for k in range(K):
+            bk = ball[:, k].reshape(B * N)
+            idx = (bk < 2.0 * reach).nonzero().squeeze(1)
+            if idx.numel() == 0:
+                out.append(bk)
+                continue
+            xs = x_flat.index_select(0, idx)
+            if B == 1:
+                xp = (xs - t[0, k]) @ R[0, k]  # rows: R^T (x - t)
+            else:
+                b = torch.div(idx, N, rounding_mode="floor")
+                xp = torch.einsum("mji,mj->mi", R[:, k].index_select(0, b), xs - t[:, k].index_select(0, b))
+            bs = bk.index_select(0, idx)
+            u = ((2.0 * reach - bs) / reach).clamp(0.0, 1.0)
+            out.append(bk.index_add(0, idx, u * u * (3.0 - 2.0 * u) * self._mlp(k, xp)))
+        return torch.stack(out).reshape(K, B, N).permute(1, 0, 2)
+
 
 class FastSDFNet(nn.Module):
     """sdf(x, q) in network units: (B, N, 3) points, (B, dof) joints in [-1, 1] -> (B, N)."""
@@ -360,13 +396,8 @@ class FastSDFNet(nn.Module):
         return torch.cat([R.flatten(-2), t], -1).flatten(1)
 
     def part_sdf(self, x_net: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3) world points, part poses -> (B, K, N) SDF of every part."""
-        B, N, _ = x_net.shape
-        # x_part = R^T (x - t): (B, K, N, 3)
-        x_part = torch.einsum("bkji,bknj->bkni", R, x_net.unsqueeze(1) - t.unsqueeze(2))
-        x_part = x_part.permute(1, 0, 2, 3).reshape(self.parts, B * N, 3)
-        d = self.shapes(x_part)  # (K, B*N)
-        return d.reshape(self.parts, B, N).permute(1, 0, 2)
+        """(B, N, 3) world points, part poses -> (B, K, N) SDF of every part (:meth:`PartShapes.posed`)."""
+        return self.shapes.posed(x_net, R, t)
 
     def combine(self, d_parts: torch.Tensor) -> torch.Tensor:
         k = self.cfg.part_sharpness
