@@ -132,3 +132,34 @@ def test_write_interpolation_refuses_before_any_work(box_models, tmp_path):
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
     written = write_interpolation(model, [-0.5], [0.5], tmp_path / "d", poses=3, resolution=24)
     assert [(p.name, n > 0) for p, n in written] == [("step_00.ply", True), ("step_01.ply", True), ("step_02.ply", True)]
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4, 8])
+def test_coarse_to_fine_mesh_is_the_dense_mesh(factor):
+    """Refined level by level, the mesh is the one marching cubes makes on the dense fine grid,
+    vertex for vertex: thin parts, small parts, and a body the bounds cut (closed by the
+    padding) included."""
+    rods = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.1, 0.2]])
+
+    def body(p):
+        # a capsule and a wide base cut by the bounds at z = 0, a small ball, a thin plate
+        a, b = rods
+        t = ((p - a) @ (b - a) / ((b - a) @ (b - a))).clamp(0, 1)
+        capsule = (p - (a + t[:, None] * (b - a))).norm(dim=-1) - 0.04
+        ball = (p - torch.tensor([-0.2, 0.15, 0.25])).norm(dim=-1) - 0.012
+        q = (p - torch.tensor([-0.1, -0.2, 0.15])).abs() - torch.tensor([0.12, 0.1, 0.004])
+        plate = q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+        q = (p - torch.tensor([0.1, 0.1, 0.0])).abs() - torch.tensor([0.12, 0.12, 0.05])
+        base = q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)  # wide, on the floor
+        return torch.minimum(torch.minimum(torch.minimum(capsule, ball), plate), base)
+
+    lo, hi = (-0.3, -0.3, 0.0), (0.3, 0.3, 0.35)
+    dense = mesh_from_sdf(body, lo, hi, 97, coarse_factor=1)
+    mesh = mesh_from_sdf(body, lo, hi, 97, coarse_factor=factor)
+    from scipy.spatial import cKDTree
+
+    assert len(mesh.faces) == len(dense.faces) > 1000
+    # the same vertices (up to the float32 rounding of grid points reached by other steps)
+    assert cKDTree(dense.vertices).query(mesh.vertices)[0].max() < 1e-6
+    assert cKDTree(mesh.vertices).query(dense.vertices)[0].max() < 1e-6
+    assert dense.vertices[:, 2].min() < lo[2]  # the floor's cut is closed by the padding

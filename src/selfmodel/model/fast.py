@@ -60,6 +60,11 @@ class FastConfig:
     wx200) outside its ball a part's residual network acts; 0: everywhere."""
 
 
+def _silu(h: torch.Tensor) -> torch.Tensor:
+    """SiLU, in place when no gradient will flow through ``h`` (a query: one allocation fewer)."""
+    return torch.nn.functional.silu(h, inplace=not h.requires_grad)
+
+
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3)."""
     x, y, z = axis.unbind(-1)
@@ -249,15 +254,12 @@ class PartShapes(nn.Module):
         return torch.minimum(self.bound_log_radius.exp(), self.max_radius)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """[x, sin(pi 2^l x), cos(pi 2^l x)] for l < L, by the double-angle recurrence (two
-        transcendental calls per coordinate instead of 2L)."""
-        s, c = torch.sin(math.pi * x), torch.cos(math.pi * x)
-        sins, coss = [s], [c]
-        for _ in range(self.cfg.fourier_bands - 1):
-            s, c = 2 * s * c, 1 - 2 * s * s
-            sins.append(s)
-            coss.append(c)
-        return torch.cat([x, *sins, *coss], -1)
+        """[x, sin(pi 2^l x), cos(pi 2^l x)] for l < L (..., 3) -> (..., 3 + 6 L): every octave's
+        sines in one call and its cosines in another (fewer, larger kernels than an octave at a
+        time, and no error carried from octave to octave as in a double-angle recurrence)."""
+        L = self.cfg.fourier_bands
+        a = x.unsqueeze(-2) * (math.pi * 2.0 ** torch.arange(L, dtype=x.dtype, device=x.device)).unsqueeze(-1)
+        return torch.cat([x, torch.sin(a).flatten(-2), torch.cos(a).flatten(-2)], -1)
 
     def _mlp(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Residual of part ``k`` at its points (M, 3) -> (M,)."""
@@ -266,7 +268,7 @@ class PartShapes(nn.Module):
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
             h = torch.addmm(b[k].to(h.dtype), h, W[k].to(h.dtype))
             if i < n - 1:
-                h = torch.nn.functional.silu(h)
+                h = _silu(h)
         return h[:, 0].float()
 
     def single(self, k: int, x: torch.Tensor) -> torch.Tensor:
@@ -292,7 +294,7 @@ class PartShapes(nn.Module):
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
             h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
             if i < n - 1:
-                h = torch.nn.functional.silu(h)
+                h = _silu(h)
         return h.squeeze(-1).float()
 
     def forward(self, x_part: torch.Tensor) -> torch.Tensor:

@@ -154,12 +154,13 @@ class LearnedSelfModel(SelfModel):
 
     def _sdf(self, p_world: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         lo, hi = self._lo.to(p_world.dtype), self._hi.to(p_world.dtype)
-        p_in = torch.maximum(torch.minimum(p_world, hi), lo)
-        outside = (p_world - p_in).norm(dim=-1)
+        p_in = torch.clamp(p_world, lo, hi)
+        # the common case, every point within the bounds, skips the distance to the box
+        outside = None if torch.equal(p_in, p_world) else (p_world - p_in).norm(dim=-1)
         x_net = self.normalizer.points_to_net(p_in)
         q_net = self.normalizer.joints_to_net(q)
         d = self.normalizer.distance_to_world(self.net(x_net.float(), q_net.float()).to(p_world.dtype))
-        return d + outside
+        return d if outside is None else d + outside
 
     def _kinematic_features(self, q: torch.Tensor) -> torch.Tensor:
         return self.net.kinematic_features(self.normalizer.joints_to_net(q).float())

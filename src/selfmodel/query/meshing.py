@@ -1,10 +1,11 @@
 """Belief meshes: marching cubes on an SDF, coarse to fine.
 
-The SDF is first sampled on a coarse grid; only the coarse cells that can hold the surface
-(|sdf| at a corner below the cell's diagonal, since a signed distance changes by at most the
-distance travelled) are refined to the fine grid, and marching cubes runs on the fine
-vertices that were evaluated. Far from the surface the fine volume holds the coarse values
-upsampled, which have the right sign. The result equals a dense fine-grid mesh wherever the
+The SDF is first sampled on a coarse grid; only the cells that can hold the surface (|sdf| at a
+corner below the cell's diagonal, since a signed distance changes by at most the distance
+travelled) are refined, halving the step level by level down to the fine grid (so the band
+of fine samples is a few fine steps thick, not a coarse one), and marching cubes runs on the
+fine vertices that were evaluated. Far from the surface every level holds the value of the
+nearest vertex of the level above, which has the right sign. The result equals a dense fine-grid mesh wherever the
 SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
 """
 
@@ -74,38 +75,67 @@ def mesh_from_sdf(
     f = int(coarse_factor)
     h = float(np.max(hi - lo)) / (int(resolution) - 1)
     nc = np.ceil((hi - lo) / (h * f) - 1e-9).astype(int) + 1  # coarse vertices per axis
-    nf = (nc - 1) * f + 1  # fine vertices per axis
 
-    # coarse pass
+    # the coarse grid, every vertex
     ci = np.stack(np.meshgrid(*[np.arange(n) for n in nc], indexing="ij"), -1).reshape(-1, 3)
-    vc = _eval(sdf, lo, h * f, ci, dtype, device).reshape(nc)
-    if f == 1:
-        vol = vc
-        mask = None
-    else:
-        corner_min = np.full(tuple(nc - 1), np.inf, np.float32)
+    vol = _eval(sdf, lo, h * f, ci, dtype, device).reshape(nc)
+    g = f  # fine steps per step of the current level
+    while g > 1:
+        # the next level halves the step (or goes straight to the fine grid from an odd one)
+        g_next = g // 2 if g % 2 == 0 else 1
+        r = g // g_next
+        n = np.array(vol.shape)
+        n_next = (n - 1) * r + 1
+        # cells of this level that can hold the surface (an SDF changes by at most the distance
+        # travelled); every other cell keeps one sign, which its nearest vertex gives the next level
+        corner_min = np.full(tuple(n - 1), np.inf, np.float32)
+        signed_min = np.full(tuple(n - 1), np.inf, np.float32)
         for a in (0, 1):
             for b in (0, 1):
                 for c in (0, 1):
-                    corner_min = np.minimum(corner_min, np.abs(vc[a : a + nc[0] - 1, b : b + nc[1] - 1, c : c + nc[2] - 1]))
-        marked = corner_min < safety * f * h * np.sqrt(3.0)
-        vol = torch.nn.functional.interpolate(
-            torch.from_numpy(vc)[None, None], size=tuple(int(n) for n in nf), mode="trilinear", align_corners=True
-        )[0, 0].numpy()
-        mask = np.zeros(tuple(nf), bool)
-        for a in range(f + 1):
-            for b in range(f + 1):
-                for c in range(f + 1):
-                    mask[a : a + (nc[0] - 1) * f : f, b : b + (nc[1] - 1) * f : f, c : c + (nc[2] - 1) * f : f] |= marked
-        fi = np.argwhere(mask)
-        if len(fi):
-            vol[mask] = _eval(sdf, lo, h, fi, dtype, device)
-    padded = np.pad(vol, 1, constant_values=h)
+                    v = vol[a : a + n[0] - 1, b : b + n[1] - 1, c : c + n[2] - 1]
+                    corner_min = np.minimum(corner_min, np.abs(v))
+                    signed_min = np.minimum(signed_min, v)
+        thr = safety * g * h * np.sqrt(3.0)
+        marked = corner_min < thr
+        # the bounds close a body they cut (the padding is outside): a cell on the boundary
+        # with a corner inside holds that closing surface
+        edge = np.zeros(tuple(n - 1), bool)
+        for ax in range(3):
+            sl = [slice(None)] * 3
+            for end in (0, -1):
+                sl[ax] = end
+                edge[tuple(sl)] = True
+        marked |= edge & (signed_min < thr)
+        up = torch.nn.functional.interpolate(torch.from_numpy(vol)[None, None], size=tuple(int(k) for k in n_next),
+                                             mode="nearest")[0, 0].numpy()
+        if g_next == 1:
+            # the fine level is made padded (one layer of positive values, and of the mask)
+            padded = np.full(tuple(n_next + 2), h, np.float32)
+            padded_mask = np.ones(tuple(n_next + 2), bool)
+            nxt, mask = padded[1:-1, 1:-1, 1:-1], padded_mask[1:-1, 1:-1, 1:-1]
+            nxt[...] = up
+            mask[...] = False
+        else:
+            nxt, mask = up.copy(), np.zeros(tuple(n_next), bool)
+        nxt[::r, ::r, ::r] = vol
+        for a in range(r + 1):
+            for b in range(r + 1):
+                for c in range(r + 1):
+                    mask[a : a + (n[0] - 1) * r : r, b : b + (n[1] - 1) * r : r, c : c + (n[2] - 1) * r : r] |= marked
+        todo = mask.copy()
+        todo[::r, ::r, ::r] = False  # this level's vertices are known already
+        idx = np.argwhere(todo)
+        if len(idx):
+            nxt[todo] = _eval(sdf, lo, h * g_next, idx, dtype, device)
+        vol, g = nxt, g_next
+    kw = {}
+    if f == 1:
+        padded = np.pad(vol, 1, constant_values=h)
+    else:
+        kw["mask"] = padded_mask
     if padded.min() > 0 or padded.max() < 0:
         raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
-    kw = {}
-    if mask is not None:
-        kw["mask"] = np.pad(mask, 1, constant_values=True)
     # gradient_direction "descent": the values fall towards the body (an SDF's do), so the
     # faces wind counter-clockwise seen from outside; do not reverse them
     verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), gradient_direction="descent", **kw)
