@@ -80,7 +80,8 @@ class TouchOptions:
     order (Gauss-Newton on the one residual); Adam alone circles the last millimetres. 0: never."""
     keep: int = 16
     """After ``prune_after`` steps only this many starts (those with the lowest objective so
-    far; at least twice ``early_stop_count``) go on descending; 0: all of them to the end."""
+    far; at least four times ``early_stop_count``: the avoid task's goals need the spread) go on
+    descending; 0: all of them to the end."""
     prune_after: int = 5
     """Steps every start descends before the pruning to ``keep``."""
     seed: int = 0
@@ -256,7 +257,7 @@ def touch(
     best_pred = torch.full_like(best_key, float("inf"))
     active = torch.arange(o.starts, device=dev)
     need = o.early_stop_count
-    keep = max(o.keep, 2 * need) if o.keep > 0 else o.starts
+    keep = max(o.keep, 4 * need) if o.keep > 0 else o.starts
     tested: tuple | None = None  # the close starts the feasible test last saw
     it = 0
     for it in range(1, o.iterations + 2):
