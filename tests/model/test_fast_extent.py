@@ -61,3 +61,26 @@ def test_dense_and_selected_paths_agree_in_values_and_gradients(box_arm_run, mon
     near = (x_part.detach() - shapes.bound_center).norm(dim=-1) - shapes.radius() < 2 * m.net.cfg.residual_reach
     assert near.any() and (~near).any()  # both kinds of point are in the test
     assert torch.allclose(d0, d1, atol=1e-5) and torch.allclose(g0, g1, atol=1e-4)
+
+
+def test_posed_parts_equal_the_part_frame_sdf(box_arm_run):
+    """The world-frame path (balls measured in the world, only near points posed) gives every
+    part's SDF as the part-frame path does at the points brought into each part's frame, for
+    one pose and for several (values and gradients)."""
+    m = LearnedSelfModel.load(box_arm_run)
+    net = m.net
+    rng = np.random.default_rng(2)
+    lo, hi = m.bounds_m
+    for B, N in ((1, 6000), (3, 2000)):  # above the dense threshold: the selections run
+        x = torch.as_tensor(m.normalizer.points_to_net(rng.uniform(lo, hi, (B, N, 3))), dtype=torch.float32)
+        x.requires_grad_(True)
+        R, t = net.kinematic(torch.as_tensor(rng.uniform(-1, 1, (B, m.dof)), dtype=torch.float32))
+        new = net.shapes.posed(x, R, t)
+        x_part = torch.einsum("bkji,bknj->bkni", R, x.unsqueeze(1) - t.unsqueeze(2))
+        old = net.shapes(x_part.permute(1, 0, 2, 3).reshape(net.parts, B * N, 3)).reshape(net.parts, B, N).permute(1, 0, 2)
+        near = old < 2 * net.cfg.residual_reach
+        assert near.any() and (~near).any()
+        assert torch.allclose(new, old, atol=1e-5)
+        (g_new,) = torch.autograd.grad(new.amin(1).sum(), x)
+        (g_old,) = torch.autograd.grad(old.amin(1).sum(), x)
+        assert torch.allclose(g_new, g_old, atol=1e-4)

@@ -65,6 +65,13 @@ def _silu(h: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.silu(h, inplace=not h.requires_grad)
 
 
+def _fade(ball: torch.Tensor, reach: float) -> torch.Tensor:
+    """Weight of a part's residual at ball distance ``ball``: 1 within ``reach`` of the ball's
+    surface, a smoothstep down to 0 at ``2 reach``."""
+    t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3)."""
     x, y, z = axis.unbind(-1)
@@ -277,8 +284,7 @@ class PartShapes(nn.Module):
         reach = self.cfg.residual_reach
         if reach <= 0:
             return ball + self._mlp(k, x)
-        t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
-        w = t * t * (3.0 - 2.0 * t)
+        w = _fade(ball, reach)
         idx = (ball < 2.0 * reach).nonzero().squeeze(1)
         if idx.numel() == 0:
             return ball
@@ -308,8 +314,7 @@ class PartShapes(nn.Module):
         reach = self.cfg.residual_reach
         if reach <= 0:
             return ball + self._dense_mlp(x_part)
-        t = ((2.0 * reach - ball) / reach).clamp(0.0, 1.0)
-        w = t * t * (3.0 - 2.0 * t)
+        w = _fade(ball, reach)
         if x_part.shape[0] * x_part.shape[1] <= self.DENSE_ROWS:
             # few points (a touch search, a planner's check): every part's network at every
             # point in one batched pass costs less than the per-part selections; the weight is
@@ -357,8 +362,7 @@ class PartShapes(nn.Module):
                 b = torch.div(idx, N, rounding_mode="floor")
                 xp = torch.einsum("mji,mj->mi", R[:, k].index_select(0, b), xs - t[:, k].index_select(0, b))
             bs = bk.index_select(0, idx)
-            u = ((2.0 * reach - bs) / reach).clamp(0.0, 1.0)
-            out.append(bk.index_add(0, idx, u * u * (3.0 - 2.0 * u) * self._mlp(k, xp)))
+            out.append(bk.index_add(0, idx, _fade(bs, reach) * self._mlp(k, xp)))
         return torch.stack(out).reshape(K, B, N).permute(1, 0, 2)
 
 

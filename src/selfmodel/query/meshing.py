@@ -5,8 +5,9 @@ corner below the cell's diagonal, since a signed distance changes by at most the
 travelled) are refined, halving the step level by level down to the fine grid (so the band
 of fine samples is a few fine steps thick, not a coarse one), and marching cubes runs on the
 fine vertices that were evaluated. Far from the surface every level holds the value of the
-nearest vertex of the level above, which has the right sign. The result equals a dense fine-grid mesh wherever the
-SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
+nearest vertex of the level above, which has the right sign. The result equals a dense
+fine-grid mesh wherever the SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor
+covers the rest).
 """
 
 from __future__ import annotations
