@@ -116,7 +116,7 @@ def test_training_starts_from_the_registration_and_a_resume_keeps_it(noisy, tmp_
     calls = []
     real = loop.start_calibration
     monkeypatch.setattr(loop, "start_calibration", lambda *a, **k: calls.append(1) or real(*a, **k))
-    tiny_chain = ChainInitConfig(search_poses=30, points_per_pose=512, screen_points=5000, search=((0.2, 5), (0.02, 3)),
+    tiny_chain = ChainInitConfig(discovery_points=1000, search_poses=30, points_per_pose=512, screen_points=5000, search=((0.2, 5), (0.02, 3)),
                                  tilt_search=((0.45, 5), (0.05, 3)), refine_rounds=1)
     cfg = preset_config("fast", steps=3, poses_per_step=2, points_per_pose=256, val_every_s=1e9,
                         checkpoint_every_s=1e9, threads=1, fast={"max_poses": 10, "chain_init": tiny_chain,

@@ -195,8 +195,11 @@ class _Voxels:
         self.h = h
 
     def keys(self, X: np.ndarray) -> np.ndarray:
-        k = np.floor(X / self.h).astype(np.int64) + (1 << 20)
-        return (k[..., 0] << 42) | (k[..., 1] << 21) | k[..., 2]
+        k = np.floor(X / self.h).astype(np.int64)
+        k += 1 << 20
+        k[..., 0] <<= 42
+        k[..., 1] <<= 21
+        return k[..., 0] | k[..., 1] | k[..., 2]
 
     def concentration(self, P: np.ndarray) -> float:
         """Sum of squared voxel counts of points P (M, 3): larger when they pile up."""
@@ -212,8 +215,17 @@ class _Voxels:
 
     def point_counts(self, P: np.ndarray) -> np.ndarray:
         """For each point of P (M, 3): how many points of P share its voxel."""
-        _, inv, c = np.unique(self.keys(P), return_inverse=True, return_counts=True)
-        return c[inv]
+        # one unstable argsort (np.unique's inverse takes a stable one, 3x slower)
+        k = self.keys(P)
+        order = np.argsort(k)
+        s = k[order]
+        run = np.empty(len(s), np.int64)
+        if len(s):
+            run[0] = 0
+            np.cumsum(s[1:] != s[:-1], out=run[1:])
+        out = np.empty(len(s), np.int64)
+        out[order] = np.bincount(run)[run]
+        return out
 
 
 class _LineSearch:
@@ -232,6 +244,7 @@ class _LineSearch:
         self.vox, self.P, self.q, self.cfg, self.prismatic = vox, P, q, cfg, prismatic
         # the angles are fixed during a search: their cosines and sines once
         self.c, self.s = np.cos(-q)[:, None], np.sin(-q)[:, None]
+        self._cs = np.concatenate([1.0 - self.c, -self.s], 1)
         self._key: bytes | None = None
         self._before = vox.point_counts(P) if gain_only else None
 
@@ -248,8 +261,9 @@ class _LineSearch:
             self._RP = P * self.c + cross * self.s + a * ((P @ a)[:, None] * (1.0 - self.c))
             self._key = key
         u = p - a * float(a @ p)
-        w = np.cross(a, p)
-        return self._RP + (1.0 - self.c) * u - self.s * w
+        w = np.array([a[1] * p[2] - a[2] * p[1], a[2] * p[0] - a[0] * p[2], a[0] * p[1] - a[1] * p[0]])
+        # [RP] + (1 - c) u - s w as one (M, 2) x (2, 3) product
+        return self._RP + self._cs @ np.stack([u, w])
 
     def score(self, a: np.ndarray, p: np.ndarray) -> float:
         if self._before is None:
