@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfmodel.train.evidence import Evidence, EvidenceConfig, build_evidence, calibrate, gap
+from selfmodel.train.evidence import Evidence, EvidenceConfig, build_evidence, calibrate, gap, usable_samples
 
 
 class _Ball(torch.nn.Module):
@@ -134,7 +134,8 @@ def test_the_bound_is_calibrated_per_distance_band():
     x_t, t_t = x.astype(np.float32), t.astype(np.float32)
     cover = {}
     for name, bands in (("pooled", ()), ("banded", (0.2, 0.5))):
-        ev, info = calibrate(net, grids, lows, EvidenceConfig(**{**cfg.__dict__, "distance_bands": bands}), x_t, t_t, q, usable)
+        c = EvidenceConfig(**{**cfg.__dict__, "distance_bands": bands, "signed_bands": False})
+        ev, info = calibrate(net, grids, lows, c, x_t, t_t, q, usable)
         xs, qs = torch.as_tensor(x_t[0][None]), torch.zeros(1, 1)
         d, g = gap(net, ev, xs, qs)
         b = ev.bound(g, d)[0].numpy()
@@ -164,3 +165,45 @@ def test_the_gap_is_computed_within_the_band_only_and_is_the_same_there():
     assert torch.equal(d0, d1)
     assert torch.allclose(g1[near], g0[near], atol=1e-6) and torch.all(g1[~near] == 0)
     assert torch.allclose(banded.bound(g1, d1), banded.bound(g0, d0), atol=1e-6)
+
+
+def test_inside_and_outside_are_calibrated_apart():
+    """A belief accurate outside but too shallow inside (as where training only bounded the
+    depth): bands of |d| pool both sides, so the inside is under-covered and the outside bound
+    is too wide; bands of the signed distance cover each side with its own value."""
+    net = _Ball((0.0, 0.0, -0.25), 0.3)
+    cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=2, distance_bands=(0.5,), min_cell=10)
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=(4, 2000, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
+    grids, lows = build_evidence(net, 0.3 * u / np.linalg.norm(u, axis=-1, keepdims=True) + [0, 0, -0.25], np.zeros((4, 1)), cfg)
+    P, S = 10, 2000
+    n = rng.normal(size=(P, S, 3)) * [0.1, 0.1, 0.0] + [0, 0, 1.0]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    d = rng.uniform(-0.02, 0.04, (P, S))  # the model's distance (a third inside): the ball's, by construction
+    x = (np.array([0.0, 0.0, -0.25]) + n * (0.3 + d)[..., None]).astype(np.float32)
+    # the truth: 1 mm off outside; inside, up to 60% deeper than the belief
+    t = np.where(d > 0, d + rng.uniform(-1e-3, 1e-3, (P, S)), d * (1 + rng.uniform(0, 0.6, (P, S)))).astype(np.float32)
+    q, usable = np.zeros((P, 1)), np.ones((P, S), bool)
+    res = {}
+    for signed in (False, True):
+        ev, info = calibrate(net, grids, lows, EvidenceConfig(**{**cfg.__dict__, "signed_bands": signed}), x, t, q, usable)
+        assert info["signed_bands"] is signed and ev.bound_values.shape[0] == (4 if signed else 2)
+        dd, g = gap(net, ev, torch.as_tensor(x[0][None]), torch.zeros(1, 1))
+        b, err, ins = ev.bound(g, dd)[0].numpy(), np.abs(dd[0].numpy() - t[0]), d[0] < 0
+        res[signed] = (np.mean((err <= b)[ins]), np.mean((err <= b)[~ins]), float(np.mean(b[~ins])))
+        back = Evidence.from_state(ev.state())  # the sidedness is kept in the file
+        assert torch.allclose(back.bound(g, dd), ev.bound(g, dd))
+    assert res[True][0] > 0.9 and res[True][1] > 0.9
+    assert res[False][0] < 0.9 or res[False][1] < 0.9
+    assert res[True][2] < 0.5 * res[False][2]  # outside, the bound is the outside's own
+
+
+def test_unknown_samples_inside_bound_the_depth_and_are_calibrated_on():
+    t = np.array([0.01, -0.01, 0.03, -0.03, -0.2])
+    unknown = np.array([False, False, True, True, True])
+    cfg = EvidenceConfig(band=0.1)
+    # exact targets within the band, and the unknown inside one (its target bounds the depth);
+    # never an unknown one outside, nor one beyond the band
+    assert usable_samples(t, unknown, cfg).tolist() == [True, True, False, True, False]
+    off = EvidenceConfig(band=0.1, one_sided=False)
+    assert usable_samples(t, unknown, off).tolist() == [True, True, False, False, False]

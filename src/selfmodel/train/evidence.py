@@ -46,7 +46,23 @@ cameras known, :attr:`~selfmodel.train.samples.SampleConfig.unseen_band_m`: deep
 saw through and training only asked the SDF to lie between the target and 0), the bound grows
 one for one with the depth beyond that band: how deep a point lies under a surface was never
 measured there. The validation targets themselves are noisy, which makes the bound
-conservative. Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel`
+conservative.
+
+Inside and outside are calibrated apart (the bands are of the signed distance), and inside on
+the *unknown* samples too (no camera saw through them and they lie deeper than the unseen band:
+:func:`usable_samples`). A belief is too shallow where training only bounded the depth, and the
+samples with exact targets all lie within the unseen band of the observed surface, so they never
+show a point that is deep in truth but believed shallow: on the panda_hand, inside points
+believed 5-10 mm deep were 10.8 mm deep on average and the bound covered 65% of them. An
+unknown sample's target, the distance to the nearest observed point, lies on the true surface,
+so its depth bounds the true depth from above, and its residual bounds the error of a belief
+shallower than that (conservatively: the whole way to the observed surface). Apart, so that
+these large inside residuals do not widen the bound outside, where a planner reads it. Measured
+on the Morphologies runs (5 test poses, points within 5 cm of the true body; the evidence
+rebuilt, the same weights), coverage (mean bound) before -> after: wx200 97.1% (4.4 mm) -> 98.2%
+(8.1 mm), kuka_iiwa 93.6% (12.8) -> 96.8% (16.9), xarm6 96.7% (12.0) -> 97.5% (13.4), panda_hand
+90.7% (11.7) -> 96.1% (16.8), a1 92.6% (10.8) -> 96.1% (20.2). Signed bands alone (exact
+targets only) cover 88.8% on the panda_hand. Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel`
 converts to metres.
 
 What validation poses cannot show: they are seen by the same cameras as the training poses, so
@@ -112,6 +128,14 @@ class EvidenceConfig:
     min_cell: int = 50
     """A (band, gap bin) cell with fewer validation residuals takes the bin's quantile over all
     bands."""
+    signed_bands: bool = True
+    """Calibrate the distance bands inside and outside the body apart (a band is a range of the
+    signed predicted distance); False: of its absolute value (earlier versions)."""
+    one_sided: bool = True
+    """Also calibrate on the inside samples that no camera saw through (module docstring): their
+    target, the distance to the nearest observed point, bounds the depth from above, so the
+    residual to it bounds the error of a belief that is too shallow there; False: exact targets
+    only (earlier versions)."""
 
 
 class Evidence(torch.nn.Module):
@@ -209,7 +233,9 @@ class Evidence(torch.nn.Module):
             b = b.max(dim=0).values
             out, last = b[i], b[-1]
         else:
-            j = torch.bucketize(sdf.abs().contiguous(), self.dist_edges.to(sdf.dtype)[1:-1], right=True)
+            # signed bands (inside and outside apart) start at -inf; earlier ones at 0, of |sdf|
+            key = sdf if bool(self.dist_edges[0] < 0) else sdf.abs()
+            j = torch.bucketize(key.contiguous(), self.dist_edges.to(sdf.dtype)[1:-1], right=True)
             out, last = b[j, i], b[j, -1]
         beyond = gap > e[-1]
         out = torch.where(beyond, last + (gap - e[-1]), out)
@@ -244,7 +270,10 @@ GAP_KIND_SURFACE = ("nearest evidence of any part, at the query point and at the
 """The same, with the gap also at the believed nearest surface point (``EvidenceConfig.surface_gap``)."""
 GAP_KIND_BANDS = GAP_KIND_SURFACE + "; calibrated per distance band; never below the gap"
 """The same, calibrated per distance band and never below the gap (``EvidenceConfig.distance_bands``,
-``gap_floor``; the default)."""
+``gap_floor``)."""
+GAP_KIND_SIGNED = GAP_KIND_BANDS + "; bands of the signed distance; unknown inside samples calibrated on as depth bounds"
+"""The same, inside and outside calibrated apart, on the unknown inside samples too
+(``EvidenceConfig.signed_bands``, ``one_sided``; the default)."""
 
 
 def _evidence_distance(evidence: Evidence, x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -373,6 +402,17 @@ def _bin_quantiles(r: np.ndarray, b: np.ndarray, bins: int, coverage: float, fal
     return np.maximum.accumulate(values)
 
 
+def usable_samples(t: np.ndarray, unknown: np.ndarray, cfg: EvidenceConfig) -> np.ndarray:
+    """The validation samples the bound is calibrated on: targets ``t`` within ``cfg.band`` of
+    the observed surface, exact ones, and with ``cfg.one_sided`` the *unknown* ones (no camera
+    saw through them, farther than the unseen band from the cloud) inside the body, whose target
+    bounds the depth from above (module docstring). Outside, an unknown target bounds nothing
+    the bound needs: it is not used."""
+    t, unknown = np.asarray(t), np.asarray(unknown, bool)
+    trusted = ~unknown | (t < 0) if cfg.one_sided else ~unknown
+    return trusted & (np.abs(t) < cfg.band)
+
+
 @torch.no_grad()
 def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
               q: np.ndarray, usable: np.ndarray, systematic: float = 0.0, inside_band: float = math.inf
@@ -393,11 +433,15 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         d, g = gap(net, ev, xs, qs)
         res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy())
         gaps.append(g[0].numpy())
-        dists.append(d[0].abs().numpy())
+        dists.append(d[0].numpy() if cfg.signed_bands else d[0].abs().numpy())
     r = np.concatenate(res) if res else np.zeros(0)
     g = np.concatenate(gaps) if gaps else np.zeros(0)
     a = np.concatenate(dists) if dists else np.zeros(0)
-    dist_edges = np.array([0.0, *sorted(f * cfg.band for f in cfg.distance_bands), math.inf])
+    cuts = sorted(f * cfg.band for f in cfg.distance_bands)
+    if cfg.signed_bands:
+        dist_edges = np.array([-math.inf, *(-c for c in reversed(cuts)), 0.0, *cuts, math.inf])
+    else:
+        dist_edges = np.array([0.0, *cuts, math.inf])
     if len(r) < 50:
         # nothing to calibrate on: no trust
         edges, values, dist_edges = np.array([0.0, 1e9]), np.ones((1, 1)), np.array([0.0, math.inf])
@@ -412,7 +456,8 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap,
                   band=cfg.band, dist_edges=torch.as_tensor(dist_edges), gap_floor=cfg.gap_floor)
     info = {"samples": int(len(r)), "gap_edges": edges.tolist(), "bound_values": values.tolist(),
-            "distance_edges": [float(v) for v in dist_edges[1:-1]], "gap_floor": bool(cfg.gap_floor),
+            "distance_edges": [float(v) for v in dist_edges[1:-1]], "signed_bands": bool(dist_edges[0] < 0),
+            "gap_floor": bool(cfg.gap_floor),
             "empirical_coverage": float(np.mean(r <= ev.bound(torch.as_tensor(g), torch.as_tensor(a)).numpy()))
             if len(r) else float("nan")}
     ev.systematic = float(systematic)
@@ -421,8 +466,9 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     info["band"] = float(cfg.band)
     info["inside_band"] = float(inside_band) if math.isfinite(inside_band) else None
     info["gap"] = GAP_KIND if not cfg.surface_gap else (
-        GAP_KIND_BANDS if cfg.distance_bands and cfg.gap_floor else GAP_KIND_SURFACE)
+        (GAP_KIND_SIGNED if cfg.signed_bands and cfg.one_sided else GAP_KIND_BANDS)
+        if cfg.distance_bands and cfg.gap_floor else GAP_KIND_SURFACE)
     return ev, info
 
 
-__all__ = ["GAP_KIND_BANDS", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap"]
+__all__ = ["GAP_KIND_BANDS", "GAP_KIND_SIGNED", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap", "usable_samples"]

@@ -46,7 +46,7 @@ from .chain_init import ChainInitConfig
 from .distributed import Distributed
 from .calibration import CameraCalibration
 from .registration import RegistrationConfig, start_calibration
-from .evidence import EvidenceConfig, build_evidence, calibrate, normal_quantile, systematic_sigma
+from .evidence import EvidenceConfig, build_evidence, calibrate, normal_quantile, systematic_sigma, usable_samples
 from .samples import KIND_BOUND, SampleConfig, pose_samples
 
 
@@ -637,7 +637,7 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
-    usable = (dv.kind != KIND_BOUND) & (np.abs(dv.t) < ec.band)
+    usable = usable_samples(dv.t, dv.kind == KIND_BOUND, ec)
     lo_b, hi_b = ds.bounds_m
     sigma_m = systematic_sigma(ec, ds.manifest.get("rig"), (np.asarray(lo_b) + np.asarray(hi_b)) / 2)
     systematic = norm.distance_to_net(normal_quantile(ec.coverage) * sigma_m)
