@@ -125,10 +125,19 @@ class RayBackend:
                     write_shard(out, s, _result(ray, ref, s, e))
                     bar.update(e - s)
         finally:
-            for ref in pending:  # interrupted or failed: stop the others (finished shards are written)
+            # interrupted or failed: stop the others (finished shards are written). Only the
+            # tasks not finished yet, and without force: a forced cancel of a task whose reply is
+            # on its way can abort the driver inside Ray (a failed check, "Tried to complete task
+            # that was not pending", seen once in 2026-12 under load); a plain one interrupts the
+            # task's Python code, and the owner's shutdown ends what is left
+            try:
+                _, running = ray.wait(list(pending), num_returns=len(pending), timeout=0) if pending else ([], [])
+            except Exception:  # noqa: BLE001 - the cluster may already be gone; nothing is left to undo
+                running = []
+            for ref in running:
                 try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001 - the cluster may already be gone; nothing is left to undo
+                    ray.cancel(ref, force=False)
+                except Exception:  # noqa: BLE001 - as above
                     pass
 
 

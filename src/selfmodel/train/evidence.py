@@ -62,8 +62,10 @@ on the Morphologies runs (5 test poses, points within 5 cm of the true body; the
 rebuilt, the same weights), coverage (mean bound) before -> after: wx200 97.1% (4.4 mm) -> 98.2%
 (8.1 mm), kuka_iiwa 93.6% (12.8) -> 96.8% (16.9), xarm6 96.7% (12.0) -> 97.5% (13.4), panda_hand
 90.7% (11.7) -> 96.1% (16.8), a1 92.6% (10.8) -> 96.1% (20.2). Signed bands alone (exact
-targets only) cover 88.8% on the panda_hand. Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel`
-converts to metres.
+targets only) cover 88.8% on the panda_hand.
+
+Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to
+metres.
 
 What validation poses cannot show: they are seen by the same cameras as the training poses, so
 an error the cameras' calibration shares with both (the whole rig off by the same motion, and
@@ -471,4 +473,5 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     return ev, info
 
 
-__all__ = ["GAP_KIND_BANDS", "GAP_KIND_SIGNED", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap", "usable_samples"]
+__all__ = ["GAP_KIND_BANDS", "GAP_KIND_SIGNED", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap",
+           "usable_samples"]
