@@ -204,6 +204,29 @@ def test_unknown_samples_inside_bound_the_depth_and_are_calibrated_on():
     cfg = EvidenceConfig(band=0.1)
     # exact targets within the band, and the unknown inside one (its target bounds the depth);
     # never an unknown one outside, nor one beyond the band
-    assert usable_samples(t, unknown, cfg).tolist() == [True, True, False, True, False]
-    off = EvidenceConfig(band=0.1, one_sided=False)
-    assert usable_samples(t, unknown, off).tolist() == [True, True, False, False, False]
+    usable, depth = usable_samples(t, unknown, cfg)
+    assert usable.tolist() == [True, True, False, True, False] and depth.tolist() == [False, False, False, True, False]
+    usable, depth = usable_samples(t, unknown, EvidenceConfig(band=0.1, one_sided=False))
+    assert usable.tolist() == [True, True, False, False, False] and not depth.any()
+
+
+def test_a_depth_bound_counts_only_where_the_belief_is_inside():
+    """An unknown sample's sign is its normal's guess: where the belief says outside, its
+    residual to a target 'inside' would widen the outside bound for nothing; where the belief
+    is inside, the residual to the depth bound is calibrated on."""
+    net = _Ball((0.0, 0.0, -0.25), 0.3)
+    cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=1, distance_bands=(0.3,), min_cell=10)
+    rng = np.random.default_rng(6)
+    u = rng.normal(size=(2, 2000, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
+    grids, lows = build_evidence(net, 0.3 * u / np.linalg.norm(u, axis=-1, keepdims=True) + [0, 0, -0.25], np.zeros((2, 1)), cfg)
+    P, S = 4, 1000
+    d = np.where(np.arange(S) % 2 == 0, 0.02, -0.02) * np.ones((P, 1))  # half outside, half inside the belief
+    x = (np.array([0.0, 0.0, -0.25]) + np.array([0, 0, 1.0]) * (0.3 + d)[..., None]).astype(np.float32)
+    t = np.where(d > 0, d, 2 * d).astype(np.float32)  # outside exact; inside, the truth twice as deep
+    t_unknown = np.full((P, S), -0.05, np.float32)  # unknown samples 'inside' at 5 cm, everywhere
+    x2, t2 = np.concatenate([x, x], 1), np.concatenate([t, t_unknown], 1)
+    depth = np.concatenate([np.zeros((P, S), bool), np.ones((P, S), bool)], 1)
+    ev, _ = calibrate(net, grids, lows, cfg, x2, t2, np.zeros((P, 1)), np.ones((P, 2 * S), bool), depth_bounds=depth)
+    b = ev.bound(torch.zeros(2), torch.tensor([0.02, -0.02])).numpy()
+    assert b[0] < 1e-3  # outside: only the exact samples (the unknown ones there are dropped)
+    assert b[1] >= 0.03 - 1e-6  # inside: the depth bound's residual, 5 cm - 2 cm

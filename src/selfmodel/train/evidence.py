@@ -56,13 +56,16 @@ show a point that is deep in truth but believed shallow: on the panda_hand, insi
 believed 5-10 mm deep were 10.8 mm deep on average and the bound covered 65% of them. An
 unknown sample's target, the distance to the nearest observed point, lies on the true surface,
 so its depth bounds the true depth from above, and its residual bounds the error of a belief
-shallower than that (conservatively: the whole way to the observed surface). Apart, so that
-these large inside residuals do not widen the bound outside, where a planner reads it. Measured
-on the Morphologies runs (5 test poses, points within 5 cm of the true body; the evidence
-rebuilt, the same weights), coverage (mean bound) before -> after: wx200 97.1% (4.4 mm) -> 98.2%
-(8.1 mm), kuka_iiwa 93.6% (12.8) -> 96.8% (16.9), xarm6 96.7% (12.0) -> 97.5% (13.4), panda_hand
-90.7% (11.7) -> 96.1% (16.8), a1 92.6% (10.8) -> 96.1% (20.2). Signed bands alone (exact
-targets only) cover 88.8% on the panda_hand.
+shallower than that (conservatively: the whole way to the observed surface). Only where the
+belief is inside too: an unknown target's sign is its normal's guess, and where the belief says
+outside (often rightly: space no camera looked into) its residual says nothing about the
+belief's error (counted, they made the clean wx200's bound 59 mm at 2-4 cm outside). Apart, so
+that these large inside residuals do not widen the bound outside, where a planner reads it.
+Measured on the Morphologies runs (5 test poses, points within 5 cm of the true body; the
+evidence rebuilt, the same weights), coverage (mean bound) before -> after: wx200 97.1% (4.4 mm)
+-> 97.9% (5.1 mm; outside 3.4 mm), kuka_iiwa 93.6% (12.8) -> 96.8% (16.9), xarm6 96.7% (12.0)
+-> 97.4% (13.4), panda_hand 90.7% (11.7) -> 95.9% (14.6), a1 92.6% (10.8) -> 95.4% (18.9).
+Signed bands alone (exact targets only) cover 88.8% on the panda_hand.
 
 Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to
 metres.
@@ -273,7 +276,8 @@ GAP_KIND_SURFACE = ("nearest evidence of any part, at the query point and at the
 GAP_KIND_BANDS = GAP_KIND_SURFACE + "; calibrated per distance band; never below the gap"
 """The same, calibrated per distance band and never below the gap (``EvidenceConfig.distance_bands``,
 ``gap_floor``)."""
-GAP_KIND_SIGNED = GAP_KIND_BANDS + "; bands of the signed distance; unknown inside samples calibrated on as depth bounds"
+GAP_KIND_SIGNED = (GAP_KIND_BANDS + "; bands of the signed distance; unknown inside samples calibrated on as depth bounds"
+                   " where the belief is inside too")
 """The same, inside and outside calibrated apart, on the unknown inside samples too
 (``EvidenceConfig.signed_bands``, ``one_sided``; the default)."""
 
@@ -404,25 +408,30 @@ def _bin_quantiles(r: np.ndarray, b: np.ndarray, bins: int, coverage: float, fal
     return np.maximum.accumulate(values)
 
 
-def usable_samples(t: np.ndarray, unknown: np.ndarray, cfg: EvidenceConfig) -> np.ndarray:
-    """The validation samples the bound is calibrated on: targets ``t`` within ``cfg.band`` of
-    the observed surface, exact ones, and with ``cfg.one_sided`` the *unknown* ones (no camera
-    saw through them, farther than the unseen band from the cloud) inside the body, whose target
-    bounds the depth from above (module docstring). Outside, an unknown target bounds nothing
-    the bound needs: it is not used."""
+def usable_samples(t: np.ndarray, unknown: np.ndarray, cfg: EvidenceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The validation samples the bound is calibrated on, and which of them only bound the
+    depth: targets ``t`` within ``cfg.band`` of the observed surface, exact ones, and with
+    ``cfg.one_sided`` the *unknown* ones (no camera saw through them, farther than the unseen
+    band from the cloud) on the inside of the observed surface, whose target bounds the depth
+    from above (module docstring; :func:`calibrate` uses them where the belief is inside too).
+    Outside, an unknown target bounds nothing the bound needs: it is not used."""
     t, unknown = np.asarray(t), np.asarray(unknown, bool)
-    trusted = ~unknown | (t < 0) if cfg.one_sided else ~unknown
-    return trusted & (np.abs(t) < cfg.band)
+    near = np.abs(t) < cfg.band
+    depth = unknown & (t < 0) & near if cfg.one_sided else np.zeros_like(unknown)
+    return (~unknown & near) | depth, depth
 
 
 @torch.no_grad()
 def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.ndarray, t: np.ndarray,
-              q: np.ndarray, usable: np.ndarray, systematic: float = 0.0, inside_band: float = math.inf
-              ) -> tuple[Evidence, dict]:
+              q: np.ndarray, usable: np.ndarray, systematic: float = 0.0, inside_band: float = math.inf,
+              depth_bounds: np.ndarray | None = None) -> tuple[Evidence, dict]:
     """The bound calibrated on validation samples x (P, S, 3) with targets t (P, S) at joints
     q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
     within ``cfg.band`` of the observed surface). ``inside_band``: the depth (network units)
-    to which training's inside targets were exact distances (module docstring)."""
+    to which training's inside targets were exact distances (module docstring). ``depth_bounds``
+    (P, S): the usable samples whose target only bounds the depth (:func:`usable_samples`); they
+    count where the belief is inside too (elsewhere the target's sign, a normal's guess, says
+    nothing about the belief's error)."""
     # the band set as queries will have it: beyond it, the gap is 0
     ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap, band=cfg.band)
     res, gaps, dists = [], [], []
@@ -433,9 +442,10 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         xs = torch.as_tensor(x[s][m][None], dtype=torch.float32)
         qs = torch.as_tensor(q[s][None], dtype=torch.float32)
         d, g = gap(net, ev, xs, qs)
-        res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy())
-        gaps.append(g[0].numpy())
-        dists.append(d[0].numpy() if cfg.signed_bands else d[0].abs().numpy())
+        keep = np.ones(int(m.sum()), bool) if depth_bounds is None else ~depth_bounds[s][m] | (d[0].numpy() < 0)
+        res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy()[keep])
+        gaps.append(g[0].numpy()[keep])
+        dists.append((d[0].numpy() if cfg.signed_bands else d[0].abs().numpy())[keep])
     r = np.concatenate(res) if res else np.zeros(0)
     g = np.concatenate(gaps) if gaps else np.zeros(0)
     a = np.concatenate(dists) if dists else np.zeros(0)

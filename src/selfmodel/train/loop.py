@@ -637,14 +637,14 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
-    usable = usable_samples(dv.t, dv.kind == KIND_BOUND, ec)
+    usable, depth_bounds = usable_samples(dv.t, dv.kind == KIND_BOUND, ec)
     lo_b, hi_b = ds.bounds_m
     sigma_m = systematic_sigma(ec, ds.manifest.get("rig"), (np.asarray(lo_b) + np.asarray(hi_b)) / 2)
     systematic = norm.distance_to_net(normal_quantile(ec.coverage) * sigma_m)
     # with the cameras known (some samples only bounded), inside targets were exact only to the
     # unseen band: deeper, the bound grows with the depth (see selfmodel.train.evidence)
     inside_band = norm.distance_to_net(cfg.fast.samples.unseen_band_m) if (data_tr.kind == KIND_BOUND).any() else math.inf
-    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable, systematic, inside_band)
+    ev, info = calibrate(model, grids, lows, ec, xv.numpy(), dv.t, dv.q, usable, systematic, inside_band, depth_bounds)
     save_tensors(RunFolder(out).evidence, ev.state())
     return {**info, "poses": int(len(pick)), "calibration_poses": int(len(val)), "units": "network",
             "systematic_sigma_m": sigma_m}
