@@ -167,6 +167,12 @@ def test_the_gap_is_computed_within_the_band_only_and_is_the_same_there():
     assert torch.allclose(banded.bound(g1, d1), banded.bound(g0, d0), atol=1e-6)
 
 
+def _cap_evidence(net, cfg, rng, poses=4):
+    """Observed points on the top cap of the ball (centre (0, 0, -0.25), radius 0.3)."""
+    u = rng.normal(size=(poses, 2000, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
+    return build_evidence(net, 0.3 * u / np.linalg.norm(u, axis=-1, keepdims=True) + [0, 0, -0.25], np.zeros((poses, 1)), cfg)
+
+
 def test_inside_and_outside_are_calibrated_apart():
     """A belief accurate outside but too shallow inside (as where training only bounded the
     depth): bands of |d| pool both sides, so the inside is under-covered and the outside bound
@@ -174,8 +180,7 @@ def test_inside_and_outside_are_calibrated_apart():
     net = _Ball((0.0, 0.0, -0.25), 0.3)
     cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=2, distance_bands=(0.5,), min_cell=10)
     rng = np.random.default_rng(4)
-    u = rng.normal(size=(4, 2000, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
-    grids, lows = build_evidence(net, 0.3 * u / np.linalg.norm(u, axis=-1, keepdims=True) + [0, 0, -0.25], np.zeros((4, 1)), cfg)
+    grids, lows = _cap_evidence(net, cfg, rng)
     P, S = 10, 2000
     n = rng.normal(size=(P, S, 3)) * [0.1, 0.1, 0.0] + [0, 0, 1.0]
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
@@ -216,9 +221,7 @@ def test_a_depth_bound_counts_only_where_the_belief_is_inside():
     is inside, the residual to the depth bound is calibrated on."""
     net = _Ball((0.0, 0.0, -0.25), 0.3)
     cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=1, distance_bands=(0.3,), min_cell=10)
-    rng = np.random.default_rng(6)
-    u = rng.normal(size=(2, 2000, 3)) * [0.15, 0.15, 0.0] + [0, 0, 1.0]
-    grids, lows = build_evidence(net, 0.3 * u / np.linalg.norm(u, axis=-1, keepdims=True) + [0, 0, -0.25], np.zeros((2, 1)), cfg)
+    grids, lows = _cap_evidence(net, cfg, np.random.default_rng(6))
     P, S = 4, 1000
     d = np.where(np.arange(S) % 2 == 0, 0.02, -0.02) * np.ones((P, 1))  # half outside, half inside the belief
     x = (np.array([0.0, 0.0, -0.25]) + np.array([0, 0, 1.0]) * (0.3 + d)[..., None]).astype(np.float32)
