@@ -107,8 +107,10 @@ def test_tilted_axes_and_an_invisible_flange_joint():
         assert np.degrees(np.arccos(np.clip(abs(chain.axes[j] @ axes[j]), -1, 1))) < 2.5, chain.axes
 
 
-def _tree_clouds(q, parents, prismatic, axes, points, parts):
-    """Each pose's cloud of a kinematic tree (product of exponentials along each part's path)."""
+def _tree_clouds(q, parents, prismatic, axes, points, parts, rng=None):
+    """Each pose's cloud of a kinematic tree (product of exponentials along each part's path). A
+    part given as a function of ``rng`` is sampled anew in every pose."""
+    parts = [(lambda r, x=x: x) if not callable(x) else x for x in parts]
     clouds = []
     for qi in q:
         T = {-1: (np.eye(3), np.zeros(3))}
@@ -122,7 +124,7 @@ def _tree_clouds(q, parents, prismatic, axes, points, parts):
                         Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
                         tj = points[j] - Rj @ points[j]
                     T[j] = (R @ Rj, R @ tj + t)
-        clouds.append(np.concatenate([parts[0]] + [parts[j + 1] @ T[j][0].T + T[j][1] for j in range(len(parents))]))
+        clouds.append(np.concatenate([parts[0](rng)] + [parts[j + 1](rng) @ T[j][0].T + T[j][1] for j in range(len(parents))]))
     return np.stack(clouds)
 
 
@@ -210,3 +212,65 @@ def test_a_turret_symmetric_about_its_own_joint_gets_its_own_part(monkeypatch):
     monkeypatch.setattr(chain_init._Estimator, "assign_parts", lambda self: None)
     greedy = estimate_chain(clouds, q, clouds[:120], q[:120], ChainInitConfig())
     assert np.linalg.norm(greedy.part_centres_m[1] - turret) > 0.02 or greedy.part_radii_m[1] > 0.06
+
+
+def _tree_frames(q, parents, prismatic, axes, points):
+    """Per pose and joint, the true map from world points to the home coordinates of the part
+    after the joint: the inverse of its pose (rotations (n, dof, 3, 3), translations (n, dof, 3))."""
+    n, dof = q.shape
+    R_out, t_out = np.zeros((n, dof, 3, 3)), np.zeros((n, dof, 3))
+    for i, qi in enumerate(q):
+        T = {-1: (np.eye(3), np.zeros(3))}
+        while len(T) <= dof:
+            for j, p in enumerate(parents):
+                if j not in T and p in T:
+                    R, t = T[p]
+                    if prismatic[j]:
+                        Rj, tj = np.eye(3), axes[j] * qi[j]
+                    else:
+                        Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
+                        tj = points[j] - Rj @ points[j]
+                    T[j] = (R @ Rj, R @ tj + t)
+        for j in range(dof):
+            R, t = T[j]
+            R_out[i, j], t_out[i, j] = R.T, -R.T @ t
+    return R_out, t_out
+
+
+def test_fingers_reported_unobserved_are_found_in_finer_frames():
+    """The hand of the test above, its two finger slides reported unobserved (as the first
+    estimate does on the panda, whose frames smear its hand): given exact frames for the other
+    joints (what training's refined axes give), both slides are found on the hand with their
+    axes; a finger that no camera sees stays unobserved (the control)."""
+    from selfmodel.train.chain_init import find_unobserved_joints
+
+    rng = np.random.default_rng(3)
+    parents = [-1, 2, 0, 2]
+    prismatic = [False, True, False, True]
+    axes = np.array([[0, 0, 1], [0, 1, 0], [0, 0, -1], [0, -1, 0]], float)
+    points = np.array([[0, 0, 0.1], [0.2, 0.05, 0.38], [0.2, 0, 0.45], [0.2, -0.05, 0.38]])
+    # every pose sees other points of each surface, as a camera does
+    boxes = [((0, 0, 0.05), (0.06, 0.06, 0.05), 400), ((0.1, 0, 0.42), (0.12, 0.03, 0.03), 400),
+             ((0.2, 0.05, 0.37), (0.012, 0.01, 0.025), 150), ((0.2, 0, 0.42), (0.025, 0.1, 0.02), 350),
+             ((0.2, -0.05, 0.37), (0.012, 0.01, 0.025), 150)]
+    parts = [lambda r, b=b: _box_points(r, *b) for b in boxes]
+    hi, lo = np.array([2.5, 0.04, 2.8, 0.04]), np.array([-2.5, 0.0, -2.8, 0.0])
+    q = rng.uniform(lo, hi, (400, 4))
+    frames = _tree_frames(q, parents, prismatic, axes, points)
+    observed = np.array([True, False, True, False])
+    guess_axes = np.where(observed[:, None], axes, np.array([0.0, 0.0, 1.0]))
+    cfg = ChainInitConfig(screen_points=15000)
+
+    def find(clouds):
+        return find_unobserved_joints(clouds, q, clouds[:200], q[:200], frames, tuple(a[:200] for a in frames),
+                                      [-1, -1, 0, 0], [False] * 4, observed, guess_axes, points, cfg)
+
+    found = find(_tree_clouds(q, parents, prismatic, axes, points, parts, rng))
+    assert sorted(found.joints) == [1, 3]
+    for i, j in enumerate(found.joints):
+        assert found.parents[i] == 2 and found.prismatic[i]
+        assert np.degrees(np.arccos(np.clip(found.axes[i] @ axes[j], -1, 1))) < 3.0, (j, found.axes)
+        assert found.part_radii_m[i] > 0
+    unseen = parts[:4] + [np.zeros((0, 3))]  # finger b: no camera sees it
+    control = find(_tree_clouds(q, parents, prismatic, axes, points, unseen, rng))
+    assert control.joints == (1,)

@@ -108,3 +108,33 @@ def test_refuses_existing_run_and_bad_numbers(box_arm_dataset, tmp_path):
     assert (run / "notes.txt").read_text() == "mine" and (run / "weights.safetensors").exists()
     assert main(["train", "--data", str(box_arm_dataset), "--out", str(tmp_path / "x"), "--minutes", "-1"]) == 2
     assert main(["train", "--data", str(tmp_path / "nodata"), "--out", str(tmp_path / "y")]) == 2
+
+
+def test_a_joint_the_estimate_missed_is_found_again_during_training(box_arm_dataset, tmp_path, monkeypatch):
+    """The chain estimate reports the arm's joint unobserved (as it does for the panda's fingers
+    in its coarse frames): part of the way through the budget, training looks for it again in
+    the model's frames, finds the turn about z and gives the arm a part; run.json records it.
+    With the search switched off (the control) the joint stays unobserved."""
+    from dataclasses import replace
+
+    from selfmodel.train import chain_init
+
+    real = chain_init.estimate_chain_from_dataset
+
+    def missed(*a, **k):
+        est = real(*a, **k)
+        return replace(est, observed=np.array([False]), axes=np.array([[1.0, 0.0, 0.0]]), axis_strength_m=np.zeros(1),
+                       part_radii_m=np.array([est.part_radii_m[0], 0.0]))
+
+    monkeypatch.setattr(chain_init, "estimate_chain_from_dataset", missed)
+    cfg = _cfg(steps=40)
+    run = train(box_arm_dataset, tmp_path / "run", cfg, progress=False)
+    rec = read_run(run)["rediscovery"]
+    assert rec["names"] == ["turn"] and rec["prismatic"] == [False] and rec["parents"] == [-1], rec
+    assert rec["at_fraction"] >= cfg.fast.rediscover_at
+    st = LearnedSelfModel.load(run).structure()
+    assert st.joints[0].observed
+    assert abs(st.joints[0].axis[2]) > np.cos(np.radians(3.0)), st.joints[0].axis
+    off = train(box_arm_dataset, tmp_path / "off", replace(cfg, fast=replace(cfg.fast, rediscover_at=0.0)), progress=False)
+    assert "rediscovery" not in read_run(off)
+    assert not LearnedSelfModel.load(off).structure().joints[0].observed

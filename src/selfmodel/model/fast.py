@@ -445,16 +445,47 @@ class FastSDFNet(nn.Module):
         self.chain.set_tree(est.parents, est.prismatic, est.observed)
         self.chain.axis_raw.copy_(torch.as_tensor(est.axes, **f32))
         self.chain.point.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.points_m)), **f32))
-        self.shapes.bound_center.copy_(torch.as_tensor(normalizer.points_to_net(np.asarray(est.part_centres_m)), **f32)[:, None])
-        radii = np.asarray(est.part_radii_m)
+        self._set_balls(np.arange(self.parts), est.part_centres_m, est.part_radii_m, normalizer)
+
+    @torch.no_grad()
+    def _set_balls(self, parts: np.ndarray, centres_m, radii_m, normalizer: Normalizer) -> None:
+        """Each of ``parts``' ball at a centre (world metres at q = 0) with an RMS radius."""
+        f32 = dict(dtype=torch.float32, device=self.shapes.bound_center.device)
+        ix = torch.as_tensor(np.asarray(parts, np.int64), device=self.shapes.bound_center.device)
+        self.shapes.bound_center[ix] = torch.as_tensor(normalizer.points_to_net(np.asarray(centres_m)), **f32)[:, None]
+        radii = np.asarray(radii_m)
         # a part that explains no points (an invisible joint) starts as a 1 mm ball
         r = normalizer.distance_to_net(np.where(radii > 0, np.maximum(radii, 0.01), 0.001))
-        self.shapes.bound_log_radius.copy_(torch.log(torch.as_tensor(r, **f32))[:, None])
+        self.shapes.bound_log_radius[ix] = torch.log(torch.as_tensor(r, **f32))[:, None]
         # a ball may grow to 1.75 times its estimate, the RMS radius of its points (and at least 2 cm
         # more): the farthest point of a uniform rod lies at 1.73 RMS radii; enough to cover its
         # part, not to swallow its neighbours
         cap = np.maximum(1.75 * r, r + normalizer.distance_to_net(0.02))
-        self.shapes.max_radius.copy_(torch.as_tensor(cap, **f32)[:, None])
+        self.shapes.max_radius[ix] = torch.as_tensor(cap, **f32)[:, None]
+
+    @torch.no_grad()
+    def add_found_joints(self, found, normalizer: Normalizer) -> None:
+        """Joints found after the start (a :class:`selfmodel.train.chain_init.FoundJoints`, from
+        :func:`~selfmodel.train.chain_init.find_unobserved_joints`): their place in the tree,
+        type, axis and point, and their parts' balls; they count as observed from now on."""
+        if self.cfg.kinematics != "chain":
+            raise ValueError("add_found_joints needs the 'chain' kinematics")
+        if not found.joints:
+            return
+        j = np.asarray(found.joints, np.int64)
+        ch = self.chain
+        parents, prismatic, observed = ch.parent.cpu().numpy().copy(), ch.prismatic.cpu().numpy().copy(), ch.observed.cpu().numpy().copy()
+        parents[j], prismatic[j], observed[j] = found.parents, found.prismatic, True
+        ch.set_tree(parents, prismatic, observed)
+        f32 = dict(dtype=torch.float32, device=ch.axis_raw.device)
+        ix = torch.as_tensor(j, device=ch.axis_raw.device)
+        ch.axis_raw[ix] = torch.as_tensor(found.axes, **f32)
+        ch.point[ix] = torch.as_tensor(normalizer.points_to_net(np.asarray(found.points_m)), **f32)
+        self._set_balls(j + 1, found.part_centres_m, found.part_radii_m, normalizer)
+        # the part's network was fitted around an empty ball elsewhere: it starts again as its ball
+        for k in j + 1:
+            self.shapes.weights[-1][k].zero_()
+            self.shapes.biases[-1][k].zero_()
 
     @torch.no_grad()
     def init_from_observation(self, cloud_net: torch.Tensor, q_net: torch.Tensor) -> None:

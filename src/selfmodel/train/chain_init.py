@@ -53,7 +53,9 @@ occupied in at least ``static_fraction`` of the poses in that frame) are set asi
    symmetry, such as a flange: that joint is invisible) starts as an empty ball.
 
 Gradient descent then refines the axes, points and shapes together (the tree and the joint
-types stay as found).
+types stay as found). Part of the way through, training looks again for the joints reported
+unobserved, in the frames of the refined model (:func:`find_unobserved_joints`,
+:mod:`selfmodel.train.rediscover`): a finger lost in this estimate's coarse frames is found there.
 """
 
 from __future__ import annotations
@@ -550,7 +552,7 @@ class _Estimator:
             gain = moves(a, p)
         if prismatic and gain.any():
             p = P_all[gain].mean(0)
-        self.parents[j], self.prismatic[j] = f, prismatic
+        self.parents[j], self.prismatic[j], self.observed[j] = f, prismatic, True
         self.axes[j], self.points[j], self.strength[j] = a, p, amp
         Rs, ts, Rc, tc = self.frames[f]
         self.frames[j] = (*_compose(Rs, ts, prismatic, a, p, self.Qs[:, j]), *_compose(Rc, tc, prismatic, a, p, self.Qc[:, j]))
@@ -636,11 +638,23 @@ class _Estimator:
 
     def discover(self) -> None:
         """Greedy growth of the tree (see the module docstring)."""
-        cfg = self.cfg
         self.known = False
         self.explain(-1, self.mask.copy())
-        remaining = set(range(self.dof))
+        remaining = self._grow(set(range(self.dof)))
+        scores = self._last_scores
+        for j in sorted(remaining):  # nothing the cameras saw moves with these joints
+            cand = {f: v for (k, f), v in scores.items() if k == j and f in self.frames}
+            f = max(cand, key=lambda f: cand[f][0]) if cand else -1
+            v = cand.get(f, (0.0, False, np.eye(3)[2], self.centres[f + 1]))
+            self.unobserved(j, f, v[1], v[2], v[3])
+
+    def _grow(self, remaining: set[int]) -> set[int]:
+        """Accept joints of ``remaining`` one at a time, each in the frame where undoing it gains
+        most, while the best gain passes the tests; returns the joints left."""
+        cfg = self.cfg
+        remaining = set(remaining)
         scores: dict[tuple[int, int], tuple] = {}
+        self._last_scores = scores
         while remaining:
             idx = self.unexplained(cfg.discovery_points)
             if len(idx) < 50:
@@ -673,11 +687,41 @@ class _Estimator:
             self.accept(j, f, fresh[1], (fresh[2], fresh[3]))
             remaining.discard(j)
             scores = {k: v for k, v in scores.items() if k[0] != j}
-        for j in sorted(remaining):  # nothing the cameras saw moves with these joints
-            cand = {f: v for (k, f), v in scores.items() if k == j and f in self.frames}
-            f = max(cand, key=lambda f: cand[f][0]) if cand else -1
-            v = cand.get(f, (0.0, False, np.eye(3)[2], self.centres[f + 1]))
-            self.unobserved(j, f, v[1], v[2], v[3])
+            self._last_scores = scores
+        return remaining
+
+    def grow_in_frames(self, frames_s, frames_c, parents, prismatic, observed, axes, points) -> list[int]:
+        """Given frames for the observed joints (per pose, world -> home: rotations (m, dof, 3, 3)
+        and translations (m, dof, 3) of the search poses, the same of the centroid poses), explain
+        every observed part in them and look again for the unobserved joints that carry no
+        observed joint. Returns the joints found, in the order found."""
+        self.known = True
+        self.parents = np.asarray(parents, np.int64).copy()
+        self.prismatic = np.asarray(prismatic, bool).copy()
+        self.observed = np.asarray(observed, bool).copy()
+        self.axes = np.asarray(axes, np.float64).copy()
+        self.points = np.asarray(points, np.float64).copy()
+        Rs, ts = (np.asarray(a, np.float64) for a in frames_s)
+        Rc, tc = (np.asarray(a, np.float64) for a in frames_c)
+        self.explain(-1, self.mask.copy())
+        done, order = {-1}, []
+        while len(order) < self.dof:
+            ready = [j for j in range(self.dof) if j not in order and self.parents[j] in done]
+            if not ready:
+                raise SelfModelError("the joints' parents do not form a tree")
+            order += ready
+            done.update(ready)
+        # a joint that carries an observed one keeps its place (moving it would move them): its
+        # frame is kept, with an empty part; the others are looked for
+        free = {j for j in range(self.dof) if not self.observed[j] and not any(self.observed[k] for k in self.descendants(j))}
+        for j in order:
+            if j not in free:
+                self.frames[j] = (Rs[:, j], ts[:, j], Rc[:, j], tc[:, j])
+                self.found.append(j)
+                if self.observed[j]:
+                    self.explain(j, self.mask.copy())
+        left = self._grow(free)
+        return [j for j in self.found if j in free and j not in left]
 
     def descendants(self, j: int) -> set[int]:
         out, level = set(), {j}
@@ -809,8 +853,82 @@ def estimate_chain(
     return again.result()
 
 
-def estimate_chain_from_dataset(ds, idx: np.ndarray, cfg: ChainInitConfig = ChainInitConfig(), seed: int = 0) -> ChainEstimate:
-    """:func:`estimate_chain` on the poses ``idx`` of a :class:`selfmodel.Dataset`."""
+@dataclass(frozen=True)
+class FoundJoints:
+    """Joints that a first estimate reported unobserved and :func:`find_unobserved_joints`
+    found (world metres at q = 0, as :class:`ChainEstimate`; row i is joint ``joints[i]``)."""
+
+    joints: tuple[int, ...]
+    """The joints found (indices into the joint vector)."""
+    parents: np.ndarray
+    """(n,) each one's parent joint (-1: the base)."""
+    prismatic: np.ndarray
+    """(n,) True for a slide."""
+    axes: np.ndarray
+    """(n, 3) unit axes."""
+    points_m: np.ndarray
+    """(n, 3) a point on each axis line (a slide's: the centre of its part)."""
+    part_centres_m: np.ndarray
+    """(n, 3) the centre of the part right after each joint (home coordinates)."""
+    part_radii_m: np.ndarray
+    """(n,) its RMS radius."""
+
+    def to_dict(self) -> dict:
+        return {"joints": list(self.joints), "parents": [int(x) for x in self.parents],
+                "prismatic": [bool(x) for x in self.prismatic], "axes": np.round(self.axes, 6).tolist(),
+                "points_m": np.round(self.points_m, 6).tolist(), "part_centres_m": np.round(self.part_centres_m, 6).tolist(),
+                "part_radii_m": np.round(self.part_radii_m, 6).tolist()}
+
+
+def find_unobserved_joints(
+    centroid_clouds_m: np.ndarray,
+    centroid_joints_rad: np.ndarray,
+    clouds_m: np.ndarray,
+    cloud_joints_rad: np.ndarray,
+    centroid_frames: tuple[np.ndarray, np.ndarray],
+    cloud_frames: tuple[np.ndarray, np.ndarray],
+    parents: np.ndarray,
+    prismatic: np.ndarray,
+    observed: np.ndarray,
+    axes: np.ndarray,
+    points_m: np.ndarray,
+    cfg: ChainInitConfig = ChainInitConfig(),
+    seed: int = 0,
+) -> FoundJoints:
+    """Look again for the joints a first estimate reported unobserved, in better frames.
+
+    The first estimate's frames are only as good as its own axes: a degree off at the shoulder
+    smears the hand over a centimetre or more, and a finger that slides a few centimetres on
+    that hand is lost among the points no frame explains. Once training has refined the axes
+    (to hundredths of a degree), the model's part poses give frames in which every observed
+    part is static; in them the parts are explained again and the greedy growth of
+    :func:`estimate_chain` is run for the unobserved joints that carry no observed one (the
+    same tests: a joint whose undo gains nothing beyond chance stays unobserved).
+
+    ``*_frames`` are per pose and joint the maps from world points to the home coordinates of
+    the part right after that joint: rotations (n, dof, 3, 3) and translations (n, dof, 3) (the
+    inverse of the part's pose; the rows of the joints looked for are not read). ``parents``,
+    ``prismatic``, ``observed``, ``axes`` (dof, 3) and ``points_m`` (dof, 3) are the current tree.
+    """
+    Y = np.asarray(centroid_clouds_m, np.float64)
+    X = np.asarray(clouds_m, np.float64)
+    Qc = np.asarray(centroid_joints_rad, np.float64)
+    Qs = np.asarray(cloud_joints_rad, np.float64)
+    dof = Qc.shape[1]
+    for name, (R, t), n in (("centroid_frames", centroid_frames, len(Y)), ("cloud_frames", cloud_frames, len(X))):
+        if np.shape(R) != (n, dof, 3, 3) or np.shape(t) != (n, dof, 3):
+            raise SelfModelError(f"{name} must be rotations ({n}, {dof}, 3, 3) and translations ({n}, {dof}, 3); "
+                                 f"got {np.shape(R)} and {np.shape(t)}")
+    est = _Estimator(Y, Qc, X, Qs, cfg, seed)
+    found = est.grow_in_frames(cloud_frames, centroid_frames, parents, prismatic, observed, axes, points_m)
+    ix = np.asarray(found, np.int64)
+    return FoundJoints(tuple(int(j) for j in found), est.parents[ix].copy(), est.prismatic[ix].copy(), est.axes[ix].copy(),
+                       est.points[ix].copy(), est.centres[ix + 1].copy(), est.radii[ix + 1].copy())
+
+
+def chain_clouds(ds, idx: np.ndarray, cfg: ChainInitConfig = ChainInitConfig(), seed: int = 0):
+    """The clouds the estimate reads from the poses ``idx`` of a :class:`selfmodel.Dataset`:
+    (centroid clouds, their joints, search clouds, their joints), seeded subsets."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 23]))
     idx = np.asarray(idx)
     cidx = np.sort(rng.choice(idx, min(cfg.centroid_poses, len(idx)), replace=False))
@@ -820,4 +938,9 @@ def estimate_chain_from_dataset(ds, idx: np.ndarray, cfg: ChainInitConfig = Chai
     ccols = np.sort(rng.choice(P, min(cfg.centroid_points_per_pose, P), replace=False))
     small = [ds.gather("points_m", cidx[s : s + 256], dtype=np.float32)[:, ccols] for s in range(0, len(cidx), 256)]
     clouds = ds.gather("points_m", sidx, dtype=np.float32)[:, cols]
-    return estimate_chain(np.concatenate(small), ds.joints_rad[cidx], clouds, ds.joints_rad[sidx], cfg, seed=seed)
+    return np.concatenate(small), ds.joints_rad[cidx], clouds, ds.joints_rad[sidx]
+
+
+def estimate_chain_from_dataset(ds, idx: np.ndarray, cfg: ChainInitConfig = ChainInitConfig(), seed: int = 0) -> ChainEstimate:
+    """:func:`estimate_chain` on the poses ``idx`` of a :class:`selfmodel.Dataset`."""
+    return estimate_chain(*chain_clouds(ds, idx, cfg, seed), cfg, seed=seed)

@@ -71,6 +71,11 @@ class FastTrainConfig:
     training poses, a seeded subset of the split; 0: all of them."""
     chain_init: ChainInitConfig = field(default_factory=ChainInitConfig)
     """With 'chain' kinematics: how the kinematic chain is estimated before training."""
+    rediscover_at: float = 0.3
+    """With 'chain' kinematics: after this fraction of the budget (time, or steps), the joints
+    the chain estimate reported unobserved are looked for again in the frames of the model
+    being trained, whose axes are far finer by then (:mod:`selfmodel.train.rediscover`; its
+    time counts in the budget); 0: never."""
     calibrate_cameras: bool = True
     """Learn each camera's extrinsic error jointly with the body (when the dataset knows
     which camera saw each point; see :mod:`selfmodel.train.calibration`)."""
@@ -398,6 +403,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 record["chain_init"] = old["chain_init"]
             if "camera_registration" in old:
                 record["camera_registration"] = old["camera_registration"]
+            if "rediscovery" in old:
+                record["rediscovery"] = old["rediscovery"]
         elif not overwrite:
             raise SelfModelError(f"a run already exists at {out}; use --resume to continue it or --overwrite to replace it")
         else:
@@ -535,6 +542,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         record["status"] = {"step": step, "seconds": spent, "done": False, "prep_seconds": prep_s}
         write_run(out, record)
 
+    rediscover_pending = (cfg.preset == "fast" and record["model_config"].get("kinematics") == "chain" and init_from is None
+                          and cfg.fast.rediscover_at > 0 and "rediscovery" not in record)
     try:
         while True:
             spent = spent0 + (time.perf_counter() - t_start)
@@ -543,6 +552,12 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             if stop:
                 break
             frac = step / total_steps if total_steps else spent / budget_s
+            if rediscover_pending and frac >= cfg.fast.rediscover_at:
+                rediscover_pending = False
+                record["rediscovery"] = _rediscover(model, ds, train_idx, norm, cfg, frac)
+                if dist.lead:
+                    save()
+                    last_ckpt = time.perf_counter()
             for g in opt.param_groups:
                 g["lr"] = g.get("lr_scale", 1.0) * cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
             rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11, step] + ([dist.rank] if dist.world > 1 else [])))
@@ -587,6 +602,25 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         write_run(out, record)
     dist.barrier()
     return out
+
+
+def _rediscover(model, ds: Dataset, train_idx: np.ndarray, norm: Normalizer, cfg: TrainConfig, frac: float) -> dict:
+    """:func:`.rediscover.rediscover` during training, as run.json's ``rediscovery`` record (a
+    failure of the search is recorded, and training goes on with the tree as it was)."""
+    from .rediscover import rediscover
+
+    t0 = time.perf_counter()
+    rec: dict = {"at_fraction": round(float(frac), 4)}
+    try:
+        found = rediscover(model, ds, train_idx, norm, cfg.fast.chain_init, cfg.seed)
+    except SelfModelError as e:
+        rec["error"] = str(e)
+        found = None
+    if found is not None:
+        rec.update(found.to_dict())
+        rec["names"] = [ds.joint_names[j] for j in found.joints]
+    rec["seconds"] = round(time.perf_counter() - t0, 2)
+    return rec
 
 
 REGISTERED_FRAME = "registered cameras"
