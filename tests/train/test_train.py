@@ -108,6 +108,8 @@ def test_refuses_existing_run_and_bad_numbers(box_arm_dataset, tmp_path):
     assert (run / "notes.txt").read_text() == "mine" and (run / "weights.safetensors").exists()
     assert main(["train", "--data", str(box_arm_dataset), "--out", str(tmp_path / "x"), "--minutes", "-1"]) == 2
     assert main(["train", "--data", str(tmp_path / "nodata"), "--out", str(tmp_path / "y")]) == 2
+    assert main(["train", "--data", str(box_arm_dataset), "--out", str(tmp_path / "z"), "--fast.rediscover-at", "1.5"]) == 2
+    assert not (tmp_path / "z").exists()
 
 
 def test_a_joint_the_estimate_missed_is_found_again_during_training(box_arm_dataset, tmp_path, monkeypatch):

@@ -320,6 +320,8 @@ def train(
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1) it trains data-parallel; see
     :mod:`selfmodel.train.distributed`."""
+    if not 0.0 <= cfg.fast.rediscover_at <= 1.0:
+        raise SelfModelError(f"--fast.rediscover-at must be a fraction of the budget in [0, 1] (0: never); got {cfg.fast.rediscover_at}")
     ds = Dataset(data)
     out = Path(out)
     dev = _device(cfg.device)
