@@ -107,23 +107,29 @@ def test_tilted_axes_and_an_invisible_flange_joint():
         assert np.degrees(np.arccos(np.clip(abs(chain.axes[j] @ axes[j]), -1, 1))) < 2.5, chain.axes
 
 
+def _tree_poses(qi, parents, prismatic, axes, points):
+    """Every part's pose (R, t) at joints ``qi`` (product of exponentials along its path); -1: the base."""
+    T = {-1: (np.eye(3), np.zeros(3))}
+    while len(T) <= len(parents):
+        for j, p in enumerate(parents):
+            if j not in T and p in T:
+                R, t = T[p]
+                if prismatic[j]:
+                    Rj, tj = np.eye(3), axes[j] * qi[j]
+                else:
+                    Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
+                    tj = points[j] - Rj @ points[j]
+                T[j] = (R @ Rj, R @ tj + t)
+    return T
+
+
 def _tree_clouds(q, parents, prismatic, axes, points, parts, rng=None):
-    """Each pose's cloud of a kinematic tree (product of exponentials along each part's path). A
-    part given as a function of ``rng`` is sampled anew in every pose."""
+    """Each pose's cloud of a kinematic tree. A part given as a function of ``rng`` is sampled
+    anew in every pose."""
     parts = [(lambda r, x=x: x) if not callable(x) else x for x in parts]
     clouds = []
     for qi in q:
-        T = {-1: (np.eye(3), np.zeros(3))}
-        while len(T) <= len(parents):
-            for j, p in enumerate(parents):
-                if j not in T and p in T:
-                    R, t = T[p]
-                    if prismatic[j]:
-                        Rj, tj = np.eye(3), axes[j] * qi[j]
-                    else:
-                        Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
-                        tj = points[j] - Rj @ points[j]
-                    T[j] = (R @ Rj, R @ tj + t)
+        T = _tree_poses(qi, parents, prismatic, axes, points)
         clouds.append(np.concatenate([parts[0](rng)] + [parts[j + 1](rng) @ T[j][0].T + T[j][1] for j in range(len(parents))]))
     return np.stack(clouds)
 
@@ -220,17 +226,7 @@ def _tree_frames(q, parents, prismatic, axes, points):
     n, dof = q.shape
     R_out, t_out = np.zeros((n, dof, 3, 3)), np.zeros((n, dof, 3))
     for i, qi in enumerate(q):
-        T = {-1: (np.eye(3), np.zeros(3))}
-        while len(T) <= dof:
-            for j, p in enumerate(parents):
-                if j not in T and p in T:
-                    R, t = T[p]
-                    if prismatic[j]:
-                        Rj, tj = np.eye(3), axes[j] * qi[j]
-                    else:
-                        Rj = rotation_about(axes[j], np.array([qi[j]]))[0]
-                        tj = points[j] - Rj @ points[j]
-                    T[j] = (R @ Rj, R @ tj + t)
+        T = _tree_poses(qi, parents, prismatic, axes, points)
         for j in range(dof):
             R, t = T[j]
             R_out[i, j], t_out[i, j] = R.T, -R.T @ t
