@@ -640,21 +640,20 @@ class _Estimator:
         """Greedy growth of the tree (see the module docstring)."""
         self.known = False
         self.explain(-1, self.mask.copy())
-        remaining = self._grow(set(range(self.dof)))
-        scores = self._last_scores
+        remaining, scores = self._grow(set(range(self.dof)))
         for j in sorted(remaining):  # nothing the cameras saw moves with these joints
             cand = {f: v for (k, f), v in scores.items() if k == j and f in self.frames}
             f = max(cand, key=lambda f: cand[f][0]) if cand else -1
             v = cand.get(f, (0.0, False, np.eye(3)[2], self.centres[f + 1]))
             self.unobserved(j, f, v[1], v[2], v[3])
 
-    def _grow(self, remaining: set[int]) -> set[int]:
+    def _grow(self, remaining: set[int]) -> tuple[set[int], dict]:
         """Accept joints of ``remaining`` one at a time, each in the frame where undoing it gains
-        most, while the best gain passes the tests; returns the joints left."""
+        most, while the best gain passes the tests; returns the joints left and their last
+        screens ({(joint, frame): (gain, prismatic, axis, point)})."""
         cfg = self.cfg
         remaining = set(remaining)
         scores: dict[tuple[int, int], tuple] = {}
-        self._last_scores = scores
         while remaining:
             idx = self.unexplained(cfg.discovery_points)
             if len(idx) < 50:
@@ -687,8 +686,7 @@ class _Estimator:
             self.accept(j, f, fresh[1], (fresh[2], fresh[3]))
             remaining.discard(j)
             scores = {k: v for k, v in scores.items() if k[0] != j}
-            self._last_scores = scores
-        return remaining
+        return remaining, scores
 
     def grow_in_frames(self, frames_s, frames_c, parents, prismatic, observed, axes, points) -> list[int]:
         """Given frames for the observed joints (per pose, world -> home: rotations (m, dof, 3, 3)
@@ -720,7 +718,7 @@ class _Estimator:
                 self.found.append(j)
                 if self.observed[j]:
                     self.explain(j, self.mask.copy())
-        left = self._grow(free)
+        left, _ = self._grow(free)
         return [j for j in self.found if j in free and j not in left]
 
     def descendants(self, j: int) -> set[int]:
