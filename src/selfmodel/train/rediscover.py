@@ -6,7 +6,7 @@ is smeared over more than its own size in them, and its joint is reported unobse
 part of the budget the model's axes are refined by gradient descent (to hundredths of a
 degree on the built-in arms); :func:`rediscover` then builds the frames from the model's part
 poses, runs :func:`.chain_init.find_unobserved_joints` on the same clouds as the estimate, and
-adds what it finds to the model (:meth:`selfmodel.model.fast.FastSDF.add_found_joints`).
+adds what it finds to the model (:meth:`selfmodel.model.fast.FastSDFNet.add_found_joints`).
 """
 
 from __future__ import annotations
