@@ -45,6 +45,31 @@ def _rate(robot, rig, out: Path, n: int, workers: int) -> float:
     return n / (time.perf_counter() - t)
 
 
+def _ray_rate(robot, rig, out: Path, n: int, workers: int, same_as: Path) -> dict:
+    """Poses per second on a local Ray instance with ``workers`` CPUs (its start-up counted and
+    reported apart), and whether its files equal those of the local workers for the same seed."""
+    import hashlib
+
+    from selfmodel.data.collect_job import collect_dataset
+    from selfmodel.data.collect_ray import RayBackend
+
+    t0 = time.perf_counter()
+    with RayBackend("local", workers) as backend:
+        start_s = time.perf_counter() - t0
+        t = time.perf_counter()
+        collect_dataset(out, robot, n, rig=rig, workers=workers, backend=backend, overwrite=out.exists(),
+                        progress=False, shard_size=25)
+        secs = time.perf_counter() - t
+
+    def digests(root: Path) -> dict:
+        return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest()
+                for f in sorted(root.rglob("*")) if f.is_file() and f.suffix in (".npz", ".npy", ".safetensors")}
+
+    a, b = digests(out), digests(same_as)
+    return {"poses_per_s": n / secs, "poses_per_s_with_start": n / (secs + start_s), "start_s": start_s,
+            "files": len(a), "same_files_as_local": bool(a) and a == b}
+
+
 def run(quick: bool, work: Path) -> dict:
     from selfmodel.collect import RigConfig, Simulator
     from selfmodel.data import Dataset
@@ -60,6 +85,7 @@ def run(quick: bool, work: Path) -> dict:
         "workers_1_poses_per_s": _rate(wx, rig, work / "collect-rate-1", n_rate, 1),
         "workers_2_poses_per_s": _rate(wx, rig, work / "collect-rate-2", n_rate, 2),
     }
+    res["rate"]["ray_2"] = _ray_rate(wx, rig, work / "collect-rate-ray-2", n_rate, 2, work / "collect-rate-2")
     n_acc = 8 if quick else 30
     res["accuracy"] = {}
     for noise in (False, True):
@@ -90,6 +116,16 @@ def render(r: dict) -> str:
         "|---|---|---|",
         f"| Poses per second, 1 worker ({rate['poses']} poses) | {rate['workers_1_poses_per_s']:.1f} ({per_pose_1 * 1e3:.0f} ms per pose) | < 1 s per pose |",
         f"| Poses per second, 2 workers | {rate['workers_2_poses_per_s']:.1f} | — |",
+    ]
+    if "ray_2" in rate:
+        ray = rate["ray_2"]
+        same = ("the same files as the 2 local workers" if ray["same_files_as_local"]
+                else "**files differ from the 2 local workers'**")
+        lines.append(
+            f"| Poses per second, Ray, local instance with 2 CPUs ({same}, {ray['files']} files) | "
+            f"{ray['poses_per_s']:.1f} ({ray['poses_per_s_with_start']:.1f} with Ray's start, {ray['start_s']:.1f} s) | — |"
+        )
+    lines += [
         f"| {n:,} wx200 poses, 2 workers | {big['seconds'] / 60:.1f} min | <= 15 min (target) |",
         f"| Size of {n:,} poses ({big['points_per_pose']} points each) | {gb:.2f} GB ({big['bytes_per_pose'] / 1e3:.0f} kB per pose) | <= 2 GB for 10,000 (target) |",
     ]

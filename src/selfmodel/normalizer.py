@@ -66,7 +66,11 @@ class Normalizer:
 
     # ----- conversions (numpy or torch, any leading shape) ---------------------------------
     def points_to_net(self, p_world_m):
-        return (p_world_m - _like(self.center_m, p_world_m)) / self.metres_per_unit
+        # one new array, divided in place (a query's points are many; the subtraction's
+        # gradient does not need its result)
+        d = p_world_m - _like(self.center_m, p_world_m)
+        d /= self.metres_per_unit
+        return d
 
     def points_to_world(self, p_net):
         return p_net * self.metres_per_unit + _like(self.center_m, p_net)

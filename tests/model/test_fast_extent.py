@@ -84,3 +84,27 @@ def test_posed_parts_equal_the_part_frame_sdf(box_arm_run):
         (g_new,) = torch.autograd.grad(new.amin(1).sum(), x)
         (g_old,) = torch.autograd.grad(old.amin(1).sum(), x)
         assert torch.allclose(g_new, g_old, atol=1e-4)
+
+
+def test_the_union_of_posed_parts_is_their_minimum(box_arm_run):
+    """The query path (the minimum over the parts without making every part at every point)
+    gives ``posed(...).amin(1)``: values with and without gradients (the no-gradient path
+    works in place), gradients, one pose and several; and the net's forward is that union."""
+    m = LearnedSelfModel.load(box_arm_run)
+    net = m.net
+    rng = np.random.default_rng(3)
+    lo, hi = m.bounds_m
+    for B, N in ((1, 6000), (3, 2000), (2, 10)):  # selections; selections over poses; dense
+        x = torch.as_tensor(m.normalizer.points_to_net(rng.uniform(lo, hi, (B, N, 3))), dtype=torch.float32)
+        q = torch.as_tensor(rng.uniform(-1, 1, (B, m.dof)), dtype=torch.float32)
+        R, t = net.kinematic(q)
+        ref = net.shapes.posed(x, R, t).amin(1)
+        with torch.no_grad():
+            assert torch.allclose(net.shapes.union_posed(x, R, t), ref, atol=1e-6)
+            assert torch.allclose(net(x, q), ref, atol=1e-6)
+        xg = x.clone().requires_grad_(True)
+        u = net.shapes.union_posed(xg, R, t)
+        (g_u,) = torch.autograd.grad(u.sum(), xg)
+        xg2 = x.clone().requires_grad_(True)
+        (g_p,) = torch.autograd.grad(net.shapes.posed(xg2, R, t).amin(1).sum(), xg2)
+        assert torch.allclose(u.detach(), ref, atol=1e-6) and torch.allclose(g_u, g_p, atol=1e-5)

@@ -65,6 +65,15 @@ def _silu(h: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.silu(h, inplace=not h.requires_grad)
 
 
+def _exact(x: torch.Tensor):
+    """A context in which ``x``'s device computes in full precision even under autocast: the
+    coordinate path (part poses, points in a part's frame, ball distances) stays fp32 in a
+    bf16 training step, and only the part networks' products run in bf16 (bf16 keeps about
+    three significant digits: a coordinate of 1 network unit would be quantized by 4e-3, 2 mm
+    on the wx200)."""
+    return torch.autocast(x.device.type, enabled=False)
+
+
 def _fade(ball: torch.Tensor, reach: float) -> torch.Tensor:
     """Weight of a part's residual at ball distance ``ball``: 1 within ``reach`` of the ball's
     surface, a smoothstep down to 0 at ``2 reach``."""
@@ -273,7 +282,9 @@ class PartShapes(nn.Module):
         h = self.features(x)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.addmm(b[k].to(h.dtype), h, W[k].to(h.dtype))
+            # mm, then the bias in place: addmm first copies the broadcast bias into its output
+            # (as long as the product itself for a 64-wide layer)
+            h = torch.mm(h, W[k].to(h.dtype)).add_(b[k].to(h.dtype))
             if i < n - 1:
                 h = _silu(h)
         return h[:, 0].float()
@@ -298,7 +309,7 @@ class PartShapes(nn.Module):
         h = self.features(x_part)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b.to(h.dtype), h, W.to(h.dtype))
+            h = torch.bmm(h, W.to(h.dtype)).add_(b.to(h.dtype))
             if i < n - 1:
                 h = _silu(h)
         return h.squeeze(-1).float()
@@ -340,30 +351,86 @@ class PartShapes(nn.Module):
         frame and through its network; most points of a query far from most parts never are."""
         B, N, _ = x_world.shape
         K = self.parts
-        reach = self.cfg.residual_reach
-        if reach <= 0 or B * N * K <= self.DENSE_ROWS:
-            x_part = torch.einsum("bkji,bknj->bkni", R, x_world.unsqueeze(1) - t.unsqueeze(2))
+        if self.cfg.residual_reach <= 0 or B * N * K <= self.DENSE_ROWS:
+            with _exact(x_world):
+                x_part = torch.einsum("bkji,bknj->bkni", R.float(), (x_world.unsqueeze(1) - t.unsqueeze(2)).float())
             return self(x_part.permute(1, 0, 2, 3).reshape(K, B * N, 3)).reshape(K, B, N).permute(1, 0, 2)
-        c_world = t + torch.einsum("bkij,kj->bki", R, self.bound_center[:, 0].to(R.dtype))  # (B, K, 3)
-        ball = torch.cdist(c_world, x_world, compute_mode="donot_use_mm_for_euclid_dist")
-        ball = ball - self.radius().to(ball.dtype)  # (B, K, N)
-        x_flat = x_world.reshape(B * N, 3)
+        flat, cand, near, parts = self._sparse(x_world, R, t)
         out = []
-        for k in range(K):
-            bk = ball[:, k].reshape(B * N)
-            idx = (bk < 2.0 * reach).nonzero().squeeze(1)
-            if idx.numel() == 0:
-                out.append(bk)
-                continue
-            xs = x_flat.index_select(0, idx)
-            if B == 1:
-                xp = (xs - t[0, k]) @ R[0, k]  # rows: R^T (x - t)
-            else:
-                b = torch.div(idx, N, rounding_mode="floor")
-                xp = torch.einsum("mji,mj->mi", R[:, k].index_select(0, b), xs - t[:, k].index_select(0, b))
-            bs = bk.index_select(0, idx)
-            out.append(bk.index_add(0, idx, _fade(bs, reach) * self._mlp(k, xp)))
+        for k, idx, values in parts:
+            out.append(flat[k] if idx is None else flat[k].index_copy(0, idx, values))
         return torch.stack(out).reshape(K, B, N).permute(1, 0, 2)
+
+    def union_posed(self, x_world: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The hard union (the minimum over the parts, (B, N)) of :meth:`posed`, without making
+        every part's distance at every point: the points near no part's ball take the nearest
+        ball's distance, only the others the minimum over the parts' values. The same values as
+        ``posed(...).amin(1)``; for queries (any gradient flows as through :meth:`posed`)."""
+        B, N, _ = x_world.shape
+        if self.cfg.residual_reach <= 0 or B * N * self.parts <= self.DENSE_ROWS:
+            return self.posed(x_world, R, t).amin(1)
+        flat, cand, near, parts = self._sparse(x_world, R, t)
+        sub = flat.index_select(1, cand)  # (K, M): every part at the points near any ball
+        rows = []
+        for k, idx, values in parts:
+            rows.append(sub[k] if idx is None else sub[k].masked_scatter(near[k], values))
+        union = flat.amin(0)
+        if len(cand):
+            union = union.index_copy(0, cand, torch.stack(rows).amin(0))
+        return union.reshape(B, N)
+
+    def _ball_distances(self, x_world: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(K, B N): every part's ball distance at world points (B, N, 3), part poses (B, K, 3,
+        3), (B, K, 3). |x - c|^2 = |x|^2 + |c|^2 - 2 x.c, one batched product: 4x faster than
+        an exact distance per pair, and exact to fp32 rounding away from the centre (the error of
+        the square is about 1e-7, so about 2e-7 in the distance at 2 * reach = 0.26; the part's
+        value near its ball is measured exactly in :meth:`_sparse`)."""
+        B, N, _ = x_world.shape
+        c_world = t + torch.einsum("bkij,kj->bki", R, self.bound_center[:, 0].to(R.dtype))  # (B, K, 3)
+        sq = (x_world * x_world).sum(-1).unsqueeze(1) + (c_world * c_world).sum(-1).unsqueeze(2)
+        ball = torch.baddbmm(sq, c_world, x_world.transpose(1, 2), alpha=-2.0)
+        radius = self.radius().to(ball.dtype)
+        if torch.is_grad_enabled() and (ball.requires_grad or radius.requires_grad):
+            ball = ball.clamp_min(0.0).sqrt() - radius
+        else:
+            # in place: a query's (B, K, N) arrays are large and each new one costs page faults
+            ball = ball.clamp_min_(0.0).sqrt_().sub_(radius)
+        return ball.transpose(0, 1).reshape(self.parts, B * N)
+
+    def _sparse(self, x_world: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
+        """The work of :meth:`posed` for many points: every part's ball distance (K, B N), the
+        points near any ball (M,), which of those each part's network acts at (K, M), and per
+        part ``(k, idx, values)``: its value at the points ``idx`` (of B N) near its ball (None
+        where there are none)."""
+        B, N, _ = x_world.shape
+        K = self.parts
+        reach = self.cfg.residual_reach
+        with _exact(x_world):
+            flat = self._ball_distances(x_world, R, t)
+        x_flat = x_world.reshape(B * N, 3)
+        radius = self.radius()
+        # the points near any part's ball first (one selection over all points), then each
+        # part's among those: most points of a query lie far from every part
+        with torch.no_grad():
+            cand = (flat.amin(0) < 2.0 * reach).nonzero().squeeze(1)
+            near = flat.index_select(1, cand) < 2.0 * reach
+        parts = []
+        for k in range(K):
+            idx = cand[near[k]]
+            if idx.numel() == 0:
+                parts.append((k, None, None))
+                continue
+            with _exact(x_world):
+                xs = x_flat.index_select(0, idx)
+                if B == 1:
+                    xp = (xs - t[0, k]) @ R[0, k]  # rows: R^T (x - t)
+                else:
+                    b = torch.div(idx, N, rounding_mode="floor")
+                    xp = torch.einsum("mji,mj->mi", R[:, k].index_select(0, b), xs - t[:, k].index_select(0, b))
+                # near its ball the part's distance is measured exactly, in its frame
+                bs = (xp - self.bound_center[k].to(xp.dtype)).norm(dim=-1) - radius[k].to(xp.dtype)
+            parts.append((k, idx, bs + _fade(bs, reach) * self._mlp(k, xp)))
+        return flat, cand, near, parts
 
 
 class FastSDFNet(nn.Module):
@@ -409,10 +476,14 @@ class FastSDFNet(nn.Module):
         k = self.cfg.part_sharpness
         if k > 0:
             return -torch.logsumexp(-k * d_parts, dim=1) / k
-        return d_parts.min(dim=1).values
+        # amin, not min: no indices (20x faster on a query's (1, K, 200k)); at an exact tie
+        # the gradient is shared between the parts
+        return d_parts.amin(dim=1)
 
     def forward(self, x_net: torch.Tensor, q_net: torch.Tensor) -> torch.Tensor:
         R, t = self.kinematic(q_net)
+        if self.cfg.part_sharpness <= 0:
+            return self.shapes.union_posed(x_net, R, t)
         return self.combine(self.part_sdf(x_net, R, t))
 
     @torch.no_grad()

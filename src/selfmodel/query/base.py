@@ -297,7 +297,8 @@ class SelfModel(abc.ABC):
         p = self._to_tensor(points_world_m, "points")
         if p.ndim not in (2, 3) or p.shape[-1] != 3:
             raise SelfModelError(f"points must have shape (N, 3) or (B, N, 3); got {tuple(p.shape)}")
-        if not bool(torch.isfinite(p).all()):
+        # a finite sum means every element is finite (one pass fewer over a large query)
+        if not bool(torch.isfinite(p.sum())) and not bool(torch.isfinite(p).all()):
             raise SelfModelError("points contain NaN or infinity")
         q, single_pose, _ = self._check_joints(joints_rad)
         squeeze = p.ndim == 2 and single_pose

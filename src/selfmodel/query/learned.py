@@ -154,9 +154,11 @@ class LearnedSelfModel(SelfModel):
 
     def _sdf(self, p_world: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         lo, hi = self._lo.to(p_world.dtype), self._hi.to(p_world.dtype)
-        p_in = torch.clamp(p_world, lo, hi)
-        # the common case, every point within the bounds, skips the distance to the box
-        outside = None if torch.equal(p_in, p_world) else (p_world - p_in).norm(dim=-1)
+        # the common case, every point within the bounds, skips the clamp and the distance to the box
+        low, high = torch.aminmax(p_world.reshape(-1, 3), dim=0)
+        within = bool((low >= lo).all()) and bool((high <= hi).all())
+        p_in = p_world if within else torch.clamp(p_world, lo, hi)
+        outside = None if within else (p_world - p_in).norm(dim=-1)
         x_net = self.normalizer.points_to_net(p_in)
         q_net = self.normalizer.joints_to_net(q)
         d = self.normalizer.distance_to_world(self.net(x_net.float(), q_net.float()).to(p_world.dtype))
