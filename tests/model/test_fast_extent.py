@@ -108,3 +108,26 @@ def test_the_union_of_posed_parts_is_their_minimum(box_arm_run):
         xg2 = x.clone().requires_grad_(True)
         (g_p,) = torch.autograd.grad(net.shapes.posed(xg2, R, t).amin(1).sum(), xg2)
         assert torch.allclose(u.detach(), ref, atol=1e-6) and torch.allclose(g_u, g_p, atol=1e-5)
+
+
+def test_points_at_a_ball_centre_give_finite_gradients(box_arm_run):
+    """The balls' distances come from |x|^2 + |c|^2 - 2 x.c, which rounding makes 0 or negative
+    within about 1e-3 of a centre: a training step there (bf16 autocast, as in training) must
+    still give finite gradients to every parameter (an infinite root's gradient made NaN)."""
+    m = LearnedSelfModel.load(box_arm_run)
+    net = m.net
+    for p in net.parameters():
+        p.requires_grad_(True)
+    q = torch.zeros(2, m.dof)
+    R, t = net.kinematic(q)
+    c = (t + torch.einsum("bkij,kj->bki", R, net.shapes.bound_center[:, 0])).detach()  # (B, K, 3)
+    g = torch.Generator().manual_seed(0)
+    scale = torch.cat([torch.zeros(1), torch.logspace(-7, -3, 1999)])  # from the centre itself out
+    x = (c[:, :, None, :] + torch.randn(2, net.parts, 2000, 3, generator=g) * scale[None, None, :, None]).reshape(2, -1, 3)
+    assert x.shape[1] * net.parts > net.shapes.DENSE_ROWS  # the selections run, as in training
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        d = net(x, q).float()
+    d.abs().mean().backward()
+    assert torch.isfinite(d).all()
+    for name, p in net.named_parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all(), name

@@ -65,6 +65,11 @@ def _silu(h: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.silu(h, inplace=not h.requires_grad)
 
 
+_MIN_SQUARE = 1e-12
+"""Floor of a squared ball distance (network units^2): its root, 1e-6, is half a micrometre on
+the wx200."""
+
+
 def _exact(x: torch.Tensor):
     """A context in which ``x``'s device computes in full precision even under autocast: the
     coordinate path (part poses, points in a part's frame, ball distances) stays fp32 in a
@@ -390,11 +395,13 @@ class PartShapes(nn.Module):
         sq = (x_world * x_world).sum(-1).unsqueeze(1) + (c_world * c_world).sum(-1).unsqueeze(2)
         ball = torch.baddbmm(sq, c_world, x_world.transpose(1, 2), alpha=-2.0)
         radius = self.radius().to(ball.dtype)
+        # the square is clamped above 0: rounding makes it 0 or below within about 1e-3 of a
+        # centre, where the root's gradient would be infinite (0 * inf = NaN in a training step)
         if torch.is_grad_enabled() and (ball.requires_grad or radius.requires_grad):
-            ball = ball.clamp_min(0.0).sqrt() - radius
+            ball = ball.clamp_min(_MIN_SQUARE).sqrt() - radius
         else:
             # in place: a query's (B, K, N) arrays are large and each new one costs page faults
-            ball = ball.clamp_min_(0.0).sqrt_().sub_(radius)
+            ball = ball.clamp_min_(_MIN_SQUARE).sqrt_().sub_(radius)
         return ball.transpose(0, 1).reshape(self.parts, B * N)
 
     def _sparse(self, x_world: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
