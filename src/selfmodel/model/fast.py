@@ -358,7 +358,7 @@ class PartShapes(nn.Module):
         K = self.parts
         if self.cfg.residual_reach <= 0 or B * N * K <= self.DENSE_ROWS:
             with _exact(x_world):
-                x_part = torch.einsum("bkji,bknj->bkni", R.float(), (x_world.unsqueeze(1) - t.unsqueeze(2)).float())
+                x_part = torch.einsum("bkji,bknj->bkni", R, x_world.unsqueeze(1) - t.unsqueeze(2))
             return self(x_part.permute(1, 0, 2, 3).reshape(K, B * N, 3)).reshape(K, B, N).permute(1, 0, 2)
         flat, cand, near, parts = self._sparse(x_world, R, t)
         out = []
