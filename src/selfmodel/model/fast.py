@@ -370,7 +370,8 @@ class PartShapes(nn.Module):
         """The hard union (the minimum over the parts, (B, N)) of :meth:`posed`, without making
         every part's distance at every point: the points near no part's ball take the nearest
         ball's distance, only the others the minimum over the parts' values. The same values as
-        ``posed(...).amin(1)``; for queries (any gradient flows as through :meth:`posed`)."""
+        ``posed(...).amin(1)``, and the same gradients: the net's forward, in training and in
+        queries, with a hard union."""
         B, N, _ = x_world.shape
         if self.cfg.residual_reach <= 0 or B * N * self.parts <= self.DENSE_ROWS:
             return self.posed(x_world, R, t).amin(1)
