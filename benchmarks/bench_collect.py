@@ -61,9 +61,8 @@ def _ray_rate(robot, rig, out: Path, n: int, workers: int, same_as: Path) -> dic
                         progress=False, shard_size=25)
         secs = time.perf_counter() - t
 
-    def digests(root: Path) -> dict:
-        return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest()
-                for f in sorted(root.rglob("*")) if f.is_file() and f.suffix in (".npz", ".npy", ".safetensors")}
+    def digests(root: Path) -> dict:  # every shard's arrays (write_shard writes .npy files)
+        return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(root.rglob("*.npy"))}
 
     a, b = digests(out), digests(same_as)
     return {"poses_per_s": n / secs, "poses_per_s_with_start": n / (secs + start_s), "start_s": start_s,
