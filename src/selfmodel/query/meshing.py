@@ -3,11 +3,12 @@
 The SDF is first sampled on a coarse grid; only the cells that can hold the surface (|sdf| at a
 corner below the cell's diagonal, since a signed distance changes by at most the distance
 travelled) are refined, halving the step level by level down to the fine grid (so the band
-of fine samples is a few fine steps thick, not a coarse one), and marching cubes runs on the
-fine vertices that were evaluated. Far from the surface every level holds the value of the
-nearest vertex of the level above, which has the right sign. The result equals a dense
-fine-grid mesh wherever the SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor
-covers the rest).
+of fine samples is a few fine steps thick, not a coarse one). Far from the surface every
+level but the last holds the value of the nearest vertex of the level above, which has the
+right sign. The fine level is sparse: the SDF is evaluated at the fine vertices of the marked
+cells alone, and marching cubes meshes only the fine cells inside marked cells, in the box
+around them (no pass over the whole fine grid). The result equals a dense fine-grid mesh
+wherever the SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
 """
 
 from __future__ import annotations
@@ -43,6 +44,104 @@ def _eval(sdf: SdfFn, lo: np.ndarray, step: float, idx: np.ndarray, dtype: torch
             p = lo_t + torch.from_numpy(idx[s : s + CHUNK]).to(torch.float64) * step
             out[s : s + CHUNK] = sdf(p.to(device=device, dtype=dtype)).float().cpu().numpy()
     return out
+
+
+def _cell_min(v: np.ndarray) -> np.ndarray:
+    """The least of the 8 corner values of every cell of a grid of vertex values (one axis at a time)."""
+    v = np.minimum(v[:-1], v[1:])
+    v = np.minimum(v[:, :-1], v[:, 1:])
+    return np.minimum(v[:, :, :-1], v[:, :, 1:])
+
+
+def _fine_level(sdf: SdfFn, vol: np.ndarray, marked: np.ndarray, r: int, lo: np.ndarray, h: float, dtype, device):
+    """The fine level, sparse: the SDF at the fine vertices of the ``marked`` cells of the level
+    above (``vol``: its vertices, ``r`` fine steps apart), and the padded fine volume and cell
+    mask that marching cubes takes.
+
+    Only the fine cells inside marked cells are meshed (all their corners are evaluated), plus
+    the cells of the padding beside those that touch the bounds (the padding holds ``h``, so a
+    body the bounds cut is closed). The other fine vertices stay 0 and are never read: the
+    mask leaves out every cell that has one. (skimage's mask marks a cell by its far corner:
+    ``mask[p]`` meshes the cell whose near corner is ``p - 1``.) Memory is the dense fine
+    volume's, but no pass over it is made here beyond setting its padding."""
+    n = np.array(vol.shape)
+    nf = (n - 1) * r + 1
+    if not marked.any():
+        raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
+    # each fine vertex has one owner cell of the level above (the cell it is the near corner
+    # of, or a virtual cell past the last vertex): owner * r + o with o in [0, r)^3; a vertex is
+    # needed when a marked cell has it, i.e. its owner or (where o is 0 on an axis) the owner's
+    # neighbour below on that axis is marked
+    owner = np.zeros(tuple(n), bool)
+    owner[:-1, :-1, :-1] = marked
+    kinds = [o for o in np.ndindex(r, r, r) if o != (0, 0, 0)]  # (0, 0, 0): the level above's, known
+    if r == 2:
+        # one bit per kind: dilate the owners down each axis where the kind's offset is 0
+        dil = {(): owner}
+        for axes in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2)):
+            src = dil[axes[:-1]].copy()
+            ax = axes[-1]
+            hi_, lo_ = [slice(None)] * 3, [slice(None)] * 3
+            hi_[ax], lo_[ax] = slice(1, None), slice(None, -1)
+            src[tuple(hi_)] |= dil[axes[:-1]][tuple(lo_)]
+            dil[axes] = src
+        bits = np.zeros(tuple(n), np.uint8)
+        for k, o in enumerate(kinds):
+            bits |= dil[tuple(ax for ax in range(3) if o[ax] == 0)].view(np.uint8) << k
+        flat = np.flatnonzero(bits)
+        which = np.unpackbits(bits.ravel()[flat][:, None], axis=1, bitorder="little")[:, : len(kinds)]
+        rows, cols = np.nonzero(which)
+        own = np.stack(np.unravel_index(flat[rows], tuple(n)), -1)
+        idx = own * r + np.array(kinds)[cols]
+    else:
+        new_idx = []
+        for o in kinds:
+            need = owner.copy()
+            for ax in range(3):
+                if o[ax] == 0:
+                    hi_, lo_ = [slice(None)] * 3, [slice(None)] * 3
+                    hi_[ax], lo_[ax] = slice(1, None), slice(None, -1)
+                    need[tuple(hi_)] |= need[tuple(lo_)]
+            new_idx.append(np.argwhere(need) * r + np.array(o))
+        idx = np.concatenate(new_idx)
+    # the fine cells meshed (near corners, padded coordinates): those of the marked cells, and
+    # beside those that touch the bounds, the padding's cells
+    cells = (np.argwhere(marked)[:, None, :] * r + np.array(list(np.ndindex(r, r, r)))[None]).reshape(-1, 3)
+    low, high = cells == 0, cells == (nf - 2)
+    side = low | high
+    meshed = [cells + 1]
+    edge = side.any(axis=1)
+    if edge.any():
+        c, lw, sd = cells[edge], low[edge], side[edge]
+        for d in np.ndindex(2, 2, 2):
+            d = np.array(d, bool)
+            if d.any():
+                ok = (sd | ~d).all(axis=1)  # step off the bounds only across a side the cell touches
+                meshed.append(c[ok] + (np.where(lw, -1, 1) * d)[ok] + 1)
+    meshed = np.concatenate(meshed)
+    # the volume handed to marching cubes is the box around them (padded coordinates lo_p..hi_p)
+    lo_p, hi_p = meshed.min(axis=0), meshed.max(axis=0) + 1
+    fine = np.zeros(tuple(hi_p - lo_p + 1), np.float32)
+    for ax in range(3):
+        for end, at_bound in ((0, lo_p[ax] == 0), (-1, hi_p[ax] == nf[ax] + 1)):
+            if at_bound:  # the padding's layer
+                sl = [slice(None)] * 3
+                sl[ax] = end
+                fine[tuple(sl)] = h
+    # the level above's vertices (padded fine coordinate r * i + 1) inside the box
+    i_lo = np.maximum(0, -(-(lo_p - 1) // r))
+    i_hi = np.minimum(n - 1, (hi_p - 1) // r)
+    start = r * i_lo + 1 - lo_p
+    fine[start[0]::r, start[1]::r, start[2]::r][: i_hi[0] - i_lo[0] + 1, : i_hi[1] - i_lo[1] + 1,
+                                                : i_hi[2] - i_lo[2] + 1] = \
+        vol[i_lo[0] : i_hi[0] + 1, i_lo[1] : i_hi[1] + 1, i_lo[2] : i_hi[2] + 1]
+    if len(idx):
+        at = idx + (1 - lo_p)
+        fine[at[:, 0], at[:, 1], at[:, 2]] = _eval(sdf, lo, h, idx, dtype, device)
+    mask = np.zeros(fine.shape, bool)
+    at = meshed + (1 - lo_p)  # skimage's mask marks a cell by its far corner
+    mask[at[:, 0], at[:, 1], at[:, 2]] = True
+    return fine, mask, lo_p
 
 
 def mesh_from_sdf(
@@ -81,6 +180,7 @@ def mesh_from_sdf(
     ci = np.stack(np.meshgrid(*[np.arange(n) for n in nc], indexing="ij"), -1).reshape(-1, 3)
     vol = _eval(sdf, lo, h * f, ci, dtype, device).reshape(nc)
     g = f  # fine steps per step of the current level
+    offset = np.zeros(3)  # of the meshed volume's first vertex, fine steps past the padding's
     while g > 1:
         # the next level halves the step (or goes straight to the fine grid from an odd one)
         g_next = g // 2 if g % 2 == 0 else 1
@@ -89,14 +189,7 @@ def mesh_from_sdf(
         n_next = (n - 1) * r + 1
         # cells of this level that can hold the surface (an SDF changes by at most the distance
         # travelled); every other cell keeps one sign, which its nearest vertex gives the next level
-        corner_min = np.full(tuple(n - 1), np.inf, np.float32)
-        signed_min = np.full(tuple(n - 1), np.inf, np.float32)
-        for a in (0, 1):
-            for b in (0, 1):
-                for c in (0, 1):
-                    v = vol[a : a + n[0] - 1, b : b + n[1] - 1, c : c + n[2] - 1]
-                    corner_min = np.minimum(corner_min, np.abs(v))
-                    signed_min = np.minimum(signed_min, v)
+        corner_min, signed_min = _cell_min(np.abs(vol)), _cell_min(vol)
         thr = safety * g * h * np.sqrt(3.0)
         marked = corner_min < thr
         # the bounds close a body they cut (the padding is outside): a cell on the boundary
@@ -108,39 +201,39 @@ def mesh_from_sdf(
                 sl[ax] = end
                 edge[tuple(sl)] = True
         marked |= edge & (signed_min < thr)
+        if g_next == 1:
+            padded, padded_mask, offset = _fine_level(sdf, vol, marked, r, lo, h, dtype, device)
+            vol, g = None, 1
+            break
         up = torch.nn.functional.interpolate(torch.from_numpy(vol)[None, None], size=tuple(int(k) for k in n_next),
                                              mode="nearest")[0, 0].numpy()
-        if g_next == 1:
-            # the fine level is made padded (one layer of positive values, and of the mask)
-            padded = np.full(tuple(n_next + 2), h, np.float32)
-            padded_mask = np.ones(tuple(n_next + 2), bool)
-            nxt, mask = padded[1:-1, 1:-1, 1:-1], padded_mask[1:-1, 1:-1, 1:-1]
-            nxt[...] = up
-            mask[...] = False
-        else:
-            nxt, mask = up.copy(), np.zeros(tuple(n_next), bool)
+        nxt, mask = up, np.zeros(tuple(n_next), bool)
         nxt[::r, ::r, ::r] = vol
         for a in range(r + 1):
             for b in range(r + 1):
                 for c in range(r + 1):
                     mask[a : a + (n[0] - 1) * r : r, b : b + (n[1] - 1) * r : r, c : c + (n[2] - 1) * r : r] |= marked
-        todo = mask.copy()
-        todo[::r, ::r, ::r] = False  # this level's vertices are known already
-        idx = np.argwhere(todo)
+        mask[::r, ::r, ::r] = False  # this level's vertices are known already
+        idx = np.argwhere(mask)
         if len(idx):
-            nxt[todo] = _eval(sdf, lo, h * g_next, idx, dtype, device)
+            nxt[mask] = _eval(sdf, lo, h * g_next, idx, dtype, device)
         vol, g = nxt, g_next
     kw = {}
     if f == 1:
         padded = np.pad(vol, 1, constant_values=h)
+        if padded.min() > 0 or padded.max() < 0:
+            raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
     else:
         kw["mask"] = padded_mask
-    if padded.min() > 0 or padded.max() < 0:
-        raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh")
     # gradient_direction "descent": the values fall towards the body (an SDF's do), so the
     # faces wind counter-clockwise seen from outside; do not reverse them
-    verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), gradient_direction="descent", **kw)
-    return trimesh.Trimesh(verts + (lo - h), faces, process=False)
+    try:
+        verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), gradient_direction="descent", **kw)
+    except (ValueError, RuntimeError) as e:  # no face in the marked cells
+        if "surface" not in str(e):
+            raise
+        raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh") from None
+    return trimesh.Trimesh(verts + (lo - h + offset * h), faces, process=False)
 
 
 def model_mesh(model: SelfModel, joints_rad, resolution: int = 256, coarse_factor: int = 4):
