@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 
+from selfmodel.errors import SelfModelError
 from selfmodel.query.learned import LearnedSelfModel
 from selfmodel.query.meshing import mesh_from_sdf, model_mesh
 from selfmodel.train import PRESETS
@@ -163,3 +164,18 @@ def test_coarse_to_fine_mesh_is_the_dense_mesh(factor):
     assert cKDTree(dense.vertices).query(mesh.vertices)[0].max() < 1e-6
     assert cKDTree(mesh.vertices).query(dense.vertices)[0].max() < 1e-6
     assert dense.vertices[:, 2].min() < lo[2]  # the floor's cut is closed by the padding
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+@pytest.mark.parametrize("lift_m", [0.0005, 0.2])
+def test_an_sdf_that_never_crosses_zero_gives_one_clear_error(factor, lift_m):
+    """A body that only nears the zero level (a sphere lifted by ``lift_m``: its least value is
+    positive), or lies far outside the cells refined, is refused with the reason, not meshed and
+    not a traceback from marching cubes."""
+    c = torch.tensor([0.02, -0.01, 0.05])
+
+    def lifted(p):
+        return (p - c).norm(dim=-1) + lift_m
+
+    with pytest.raises(SelfModelError, match="does not cross zero"):
+        mesh_from_sdf(lifted, (-0.1, -0.1, -0.1), (0.1, 0.1, 0.1), 33, coarse_factor=factor)

@@ -230,7 +230,7 @@ def mesh_from_sdf(
     try:
         verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(h, h, h), gradient_direction="descent", **kw)
     except (ValueError, RuntimeError) as e:  # no face in the marked cells
-        if "surface" not in str(e):
+        if "surface" not in str(e).lower():
             raise
         raise SelfModelError("the SDF does not cross zero inside the bounds: there is no surface to mesh") from None
     return trimesh.Trimesh(verts + (lo - h + offset * h), faces, process=False)
