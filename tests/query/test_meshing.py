@@ -179,3 +179,24 @@ def test_an_sdf_that_never_crosses_zero_gives_one_clear_error(factor, lift_m):
 
     with pytest.raises(SelfModelError, match="does not cross zero"):
         mesh_from_sdf(lifted, (-0.1, -0.1, -0.1), (0.1, 0.1, 0.1), 33, coarse_factor=factor)
+
+
+def test_only_a_thin_band_around_the_surface_is_evaluated():
+    """Coarse to fine, the SDF is asked at a small share of the dense grid's vertices (the coarse
+    grid and a band a few fine steps thick), and the mesh is still the dense one."""
+    c = torch.tensor([0.01, -0.02, 0.03])
+    asked = [0]
+
+    def ball(p):
+        asked[0] += len(p)
+        return (p - c).norm(dim=-1) - 0.06
+
+    lo, hi = (-0.1, -0.1, -0.1), (0.1, 0.1, 0.1)
+    dense = mesh_from_sdf(ball, lo, hi, 129, coarse_factor=1)
+    n_dense, asked[0] = asked[0], 0
+    mesh = mesh_from_sdf(ball, lo, hi, 129, coarse_factor=4)
+    assert n_dense == 129**3
+    # the coarse grid (33^3 = 3% of the dense one) and a band around a ball whose surface is
+    # large for this box: 10.7% in all (a band twice as thick: 15.8%; a dense fine level: 100%)
+    assert asked[0] < 0.12 * n_dense
+    assert len(mesh.faces) == len(dense.faces)

@@ -1,14 +1,17 @@
 """Belief meshes: marching cubes on an SDF, coarse to fine.
 
-The SDF is first sampled on a coarse grid; only the cells that can hold the surface (|sdf| at a
-corner below the cell's diagonal, since a signed distance changes by at most the distance
-travelled) are refined, halving the step level by level down to the fine grid (so the band
-of fine samples is a few fine steps thick, not a coarse one). Far from the surface every
-level but the last holds the value of the nearest vertex of the level above, which has the
-right sign. The fine level is sparse: the SDF is evaluated at the fine vertices of the marked
-cells alone, and marching cubes meshes only the fine cells inside marked cells, in the box
-around them (no pass over the whole fine grid). The result equals a dense fine-grid mesh
-wherever the SDF is 1-Lipschitz (a learned SDF nearly is; a safety factor covers the rest).
+The SDF is first sampled on a coarse grid; only the cells that can hold the surface are
+refined: those with a corner whose |sdf| is below half the cell's diagonal times a safety
+factor (every point of a cell is within half its diagonal of a corner, and a signed distance
+changes by at most the distance travelled). The step halves level by level down to the fine
+grid, so the band of fine samples is a few fine steps thick, not a coarse one. Far from the
+surface every level but the last holds the value of the nearest vertex of the level above,
+which has the right sign. The fine level is sparse: the SDF is evaluated at the fine vertices
+of the marked cells alone, and marching cubes meshes only the fine cells inside marked cells,
+in the box around them (no pass over the whole fine grid). The result equals a dense
+fine-grid mesh wherever the SDF changes by at most ``safety`` times the distance travelled (a
+learned SDF nearly is 1-Lipschitz; checked on trained wx200 and a1 models at 256^3: the same
+faces as the dense grid).
 """
 
 from __future__ import annotations
@@ -162,8 +165,10 @@ def mesh_from_sdf(
     still gives a closed surface.
 
     ``resolution``: fine samples along the longest side of the bounds (>= 8);
-    ``coarse_factor``: fine steps per coarse step (1: plain dense evaluation); ``dtype``,
-    ``device``: of the points handed to ``sdf``."""
+    ``coarse_factor``: fine steps per coarse step (1: plain dense evaluation); ``safety``: how
+    much faster than the distance travelled the SDF may change (a cell is refined when a
+    corner's |sdf| is below ``safety`` times half its diagonal); ``dtype``, ``device``: of the
+    points handed to ``sdf``."""
     import trimesh
     from skimage.measure import marching_cubes
 
@@ -190,7 +195,7 @@ def mesh_from_sdf(
         # cells of this level that can hold the surface (an SDF changes by at most the distance
         # travelled); every other cell keeps one sign, which its nearest vertex gives the next level
         corner_min, signed_min = _cell_min(np.abs(vol)), _cell_min(vol)
-        thr = safety * g * h * np.sqrt(3.0)
+        thr = safety * 0.5 * g * h * np.sqrt(3.0)  # half the cell's diagonal
         marked = corner_min < thr
         # the bounds close a body they cut (the padding is outside): a cell on the boundary
         # with a corner inside holds that closing surface
