@@ -138,21 +138,17 @@ def unseen_split(run_dir: Path, data: Path, samples: int = 50_000, resolution: i
 
 def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: float, tag: str) -> dict:
     """Train fast and paper side by side (two processes, one thread each), then evaluate."""
-    import multiprocessing as mp
+    from _procs import run_side_by_side
 
     from selfmodel.query.evaluate import EvalConfig, evaluate
     from selfmodel.query.learned import LearnedSelfModel
 
     outs = {p: work / f"learn-{tag}{p}" for p in ("fast", "paper")}
-    ctx = mp.get_context("spawn")
     t = time.perf_counter()
-    procs = [ctx.Process(target=_train_one, args=(str(data), str(outs[p]), p, minutes, snapshot_s)) for p in outs]
-    for pr in procs:
-        pr.start()
-    for pr in procs:
-        pr.join()
-        if pr.exitcode != 0:
-            raise SystemExit(f"training failed (exit {pr.exitcode})")
+    codes = run_side_by_side([(_train_one, (str(data), str(outs[p]), p, minutes, snapshot_s)) for p in outs])
+    for code in codes:
+        if code != 0:
+            raise SystemExit(f"training failed (exit {code})")
     wall = time.perf_counter() - t
     res = {"dataset": str(data), "minutes": minutes, "eval_poses": n_eval, "train_wall_s": wall, "presets": {}}
     for preset, out in outs.items():

@@ -139,26 +139,21 @@ def _dataset(name: str, st: Settings, work: Path) -> tuple[Path, float]:
 
 def _train(name: str, data: Path, st: Settings, work: Path) -> tuple[dict[str, Path], dict[str, str], float]:
     """Train the presets not yet trained, side by side (one process and one core each)."""
-    import multiprocessing as mp
+    from _procs import run_side_by_side
 
     presets = ("fast", "paper") if st.paper else ("fast",)
     outs = {p: work / f"morph-{name}-{st.poses}-{p}" for p in presets}
     errors: dict[str, str] = {}
     todo = [p for p in presets if st.retrain or not _finished(outs[p], p, st.minutes)]
-    ctx = mp.get_context("spawn")
     t = time.perf_counter()
     err_files = {p: work / f".morph-{name}-{st.poses}-{p}.error" for p in todo}
     for f in err_files.values():
         f.unlink(missing_ok=True)
-    procs = {p: ctx.Process(target=_train_one, args=(str(data), str(outs[p]), p, st.minutes, str(err_files[p])))
-             for p in todo}
-    for pr in procs.values():
-        pr.start()
-    for p, pr in procs.items():
-        pr.join()
-        if pr.exitcode != 0:
+    codes = run_side_by_side([(_train_one, (str(data), str(outs[p]), p, st.minutes, str(err_files[p]))) for p in todo])
+    for p, code in zip(todo, codes):
+        if code != 0:
             f = err_files[p]
-            errors[p] = f.read_text() if f.exists() else f"training stopped (exit code {pr.exitcode})"
+            errors[p] = f.read_text() if f.exists() else f"training stopped (exit code {code})"
             f.unlink(missing_ok=True)
     return outs, errors, (time.perf_counter() - t if todo else 0.0)
 

@@ -90,26 +90,22 @@ def run(quick: bool, work: Path) -> dict:
 
 
 def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 10) -> dict:
-    import multiprocessing as mp
+    from _procs import run_side_by_side
 
     from selfmodel.query.evaluate import EvalConfig, evaluate
 
     t0 = time.perf_counter()
     data = _datasets(work, poses)
     collect_s = time.perf_counter() - t0
-    ctx = mp.get_context("spawn")
     outs = {name: work / f"noise-{name.replace(' ', '_').replace(',', '').replace('+', 'plus')}" for name in VARIANTS}
     names = list(VARIANTS)
     todo = [n for n in names if not _finished(outs[n], minutes)]
     for k in range(0, len(todo), 2):  # two at a time, one core each
-        procs = [ctx.Process(target=_train, args=(str(data[VARIANTS[n][0]]), str(outs[n]), minutes, VARIANTS[n][1]))
-                 for n in todo[k : k + 2]]
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join()
-            if p.exitcode != 0:
-                raise SystemExit(f"training failed (exit {p.exitcode})")
+        codes = run_side_by_side([(_train, (str(data[VARIANTS[n][0]]), str(outs[n]), minutes, VARIANTS[n][1]))
+                                  for n in todo[k : k + 2]])
+        for code in codes:
+            if code != 0:
+                raise SystemExit(f"training failed (exit {code})")
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]

@@ -35,14 +35,13 @@ def _one(run_dir: str, n: int, margin, out_file: str) -> None:
 
 def run(quick: bool, work: Path) -> dict:
     import json
-    import multiprocessing as mp
+    from _procs import run_side_by_side
 
     from selfmodel.run import RunFolder
     from selfmodel.tasks.ee_head import EEHeadConfig, train_ee_head
 
     n = 20 if quick else 1000
     res: dict = {"n": n, "seed": 0, "runs": {}}
-    ctx = mp.get_context("spawn")
     for label, folder in RUNS.items():
         run_dir = work / folder
         if not RunFolder(run_dir).exists():
@@ -52,13 +51,10 @@ def run(quick: bool, work: Path) -> dict:
             train_ee_head(run_dir, False, EEHeadConfig(steps=3000))
         print(f"[bench plan_bound] {label}: {', '.join(MARGINS)} side by side ({n} tasks each)", flush=True)
         files = {name: work / f"plan_bound-{folder}-{i}.json" for i, name in enumerate(MARGINS)}
-        procs = [ctx.Process(target=_one, args=(str(run_dir), n, m, str(files[name]))) for name, m in MARGINS.items()]
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join()
-            if p.exitcode != 0:
-                raise SystemExit(f"planning failed (exit {p.exitcode})")
+        codes = run_side_by_side([(_one, (str(run_dir), n, m, str(files[name]))) for name, m in MARGINS.items()])
+        for code in codes:
+            if code != 0:
+                raise SystemExit(f"planning failed (exit {code})")
         res["runs"][label] = {"run": str(run_dir), **{name: json.loads(f.read_text()) for name, f in files.items()}}
     return res
 
