@@ -110,3 +110,24 @@ def test_feasible_test_sees_the_starts_within_tolerance_first(wx200, oracle):
     res = touch_ee(oracle, t.center_m, t.radius_m, ee=oracle.ee_position, options=opt,
                    feasible=lambda q: (seen.append(len(q)), np.zeros(len(q), bool))[1])
     assert res.status == "unreachable" and seen == [near, 16 - near] and res.feasible_starts == 0
+
+
+def test_touch_ee_ranks_its_pool_by_the_ee_distance_without_the_sdf(wx200, oracle):
+    """The pool of a touch-EE search is ranked by the predicted EE distance alone (what ranks
+    its answers), so the SDF is never asked at the pool's joint sets: at most at the starts;
+    touch-any ranks its pool by the objective, which needs the SDF there."""
+    asked = []
+
+    class Counting(DifferentiableOracle):
+        def _sdf(self, p_world, q):
+            asked.append(int(q.shape[0]))
+            return super()._sdf(p_world, q)
+
+    counted = Counting(wx200)
+    t = make_tasks(wx200, 1, seed=3, kind="ee")[0]
+    opt = TouchOptions(starts=8, pool=64, iterations=20)
+    res = touch_ee(counted, t.center_m, t.radius_m, ee=counted.ee_position, options=opt)
+    assert asked and max(asked) <= 8 and res.status == "touched"
+    asked.clear()
+    touch_any(counted, t.center_m, t.radius_m, opt)
+    assert max(asked) == 64

@@ -56,7 +56,8 @@ class TouchOptions:
     """Settings of the joint-space descent."""
 
     starts: int = 64
-    """Initial joint sets optimized at once: the ones with the lowest objective of ``pool``."""
+    """Initial joint sets optimized at once: the best of ``pool`` by what ranks the answers
+    (touch-any: the objective; touch-EE: the predicted EE distance, which needs no SDF)."""
     pool: int = 256
     """Joint sets drawn (the home pose and seeded uniform draws) and scored once, without
     gradients, to choose the ``starts`` (a pool no larger than ``starts``: all of them start)."""
@@ -243,8 +244,10 @@ def touch(
 
     if len(q0) > o.starts:  # the starts: the lowest objective of the pool (the home pose first on ties)
         with torch.no_grad():
-            Lp, pp = objective(q0)
-            kp = rank_key(Lp, pp)
+            if lambda_ee > 0:  # ranked by the predicted EE distance alone: no SDF to ask
+                kp = ((ee(q0).to(dtype) - c_t).norm(dim=-1) - r).abs()
+            else:
+                kp = rank_key(*objective(q0))
             kp = torch.where(torch.isfinite(kp), kp, torch.full_like(kp, float("inf")))
             q0 = q0[torch.argsort(kp, stable=True)[: o.starts]]
     q = q0.clone().requires_grad_(True)
