@@ -176,6 +176,38 @@ def _newton_ee(q: torch.Tensor, ee, c: torch.Tensor, r: float, within_m: float, 
         q.copy_(torch.maximum(torch.minimum(q, hi), lo))
 
 
+class _Adam:
+    """Adam on one tensor: the update of ``torch.optim.Adam`` (defaults: betas 0.9, 0.999, eps
+    1e-8), the same operations in the same order, so the same values; without the optimizer
+    machinery, whose first use in a process imports ``torch._dynamo`` (1.5-4 s here, paid by the
+    first touch task of every process), and with the starts' moments selectable (the pruning)."""
+
+    BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
+
+    def __init__(self, like: torch.Tensor, step: int = 0, exp_avg: torch.Tensor | None = None,
+                 exp_avg_sq: torch.Tensor | None = None) -> None:
+        self.t = step
+        self.exp_avg = torch.zeros_like(like, memory_format=torch.preserve_format) if exp_avg is None else exp_avg
+        self.exp_avg_sq = torch.zeros_like(like, memory_format=torch.preserve_format) if exp_avg_sq is None else exp_avg_sq
+
+    @torch.no_grad()
+    def step(self, param: torch.Tensor, lr: float) -> None:
+        """One update of ``param`` in place from its ``.grad``, at learning rate ``lr``."""
+        b1, b2 = self.BETA1, self.BETA2
+        grad = param.grad
+        self.t += 1
+        self.exp_avg.lerp_(grad, 1 - b1)
+        self.exp_avg_sq.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+        step = float(self.t)
+        step_size = lr / (1 - b1**step)
+        denom = (self.exp_avg_sq.sqrt() / (1 - b2**step) ** 0.5).add_(self.EPS)
+        param.addcdiv_(self.exp_avg, denom, value=-step_size)
+
+    def select(self, rows: torch.Tensor) -> "_Adam":
+        """The optimizer of the starts ``rows`` alone, each with its moments."""
+        return _Adam(self.exp_avg, self.t, self.exp_avg[rows].clone(), self.exp_avg_sq[rows].clone())
+
+
 def touch(
     model: SelfModel,
     center_m,
@@ -251,7 +283,7 @@ def touch(
             kp = torch.where(torch.isfinite(kp), kp, torch.full_like(kp, float("inf")))
             q0 = q0[torch.argsort(kp, stable=True)[: o.starts]]
     q = q0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([q], lr=o.lr)
+    opt = _Adam(q)
     # every start keeps the best joints it has visited (Adam may step away from a minimum);
     # ``active`` are the starts still descending (all of them until the pruning)
     best_q = q0.clone()
@@ -290,11 +322,9 @@ def touch(
                         tested = tuple(close)
                         if int(np.asarray(feasible(np.clip(best_q.cpu().double().numpy()[close], lo, hi))).sum()) >= need:
                             break
-        for g in opt.param_groups:
-            g["lr"] = o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations)))
-        opt.zero_grad(set_to_none=True)
+        q.grad = None
         L.sum().backward()
-        opt.step()
+        opt.step(q, o.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * (it - 1) / o.iterations))))
         with torch.no_grad():
             q.copy_(torch.maximum(torch.minimum(q, hi_t), lo_t))
         if lambda_ee > 0 and o.newton_m > 0:
@@ -303,13 +333,9 @@ def touch(
             # descend on with the starts that are best so far, each with its Adam moments
             with torch.no_grad():
                 sel = torch.argsort(best_key[active], stable=True)[:keep]
-                state = opt.state[q]
                 active = active[sel]
                 q = q.detach()[sel].clone().requires_grad_(True)
-                lr = opt.param_groups[0]["lr"]
-                opt = torch.optim.Adam([q], lr=lr)
-                opt.state[q] = {"step": state["step"].clone(), "exp_avg": state["exp_avg"][sel].clone(),
-                                "exp_avg_sq": state["exp_avg_sq"][sel].clone()}
+                opt = opt.select(sel)
     q, L, pred = best_q, best_L, best_pred
     # in float64 within the limits: a float32 model's clamp can round past a limit (by 1e-8),
     # and a goal a hair outside its box is no goal for the planner
