@@ -58,15 +58,16 @@ def _cell_min(v: np.ndarray) -> np.ndarray:
 
 def _fine_level(sdf: SdfFn, vol: np.ndarray, marked: np.ndarray, r: int, lo: np.ndarray, h: float, dtype, device):
     """The fine level, sparse: the SDF at the fine vertices of the ``marked`` cells of the level
-    above (``vol``: its vertices, ``r`` fine steps apart), and the padded fine volume and cell
-    mask that marching cubes takes.
+    above (``vol``: its vertices, ``r`` fine steps apart). Returns the volume and cell mask that
+    marching cubes takes, and where the volume starts (``lo_p``, in fine steps of the grid
+    padded by one layer).
 
     Only the fine cells inside marked cells are meshed (all their corners are evaluated), plus
     the cells of the padding beside those that touch the bounds (the padding holds ``h``, so a
-    body the bounds cut is closed). The other fine vertices stay 0 and are never read: the
-    mask leaves out every cell that has one. (skimage's mask marks a cell by its far corner:
-    ``mask[p]`` meshes the cell whose near corner is ``p - 1``.) Memory is the dense fine
-    volume's, but no pass over it is made here beyond setting its padding."""
+    body the bounds cut is closed). The volume is the box around those cells; its other
+    vertices stay 0 and are never read: the mask leaves out every cell that has one.
+    (skimage's mask marks a cell by its far corner: ``mask[p]`` meshes the cell whose near
+    corner is ``p - 1``.)"""
     n = np.array(vol.shape)
     nf = (n - 1) * r + 1
     if not marked.any():
@@ -208,7 +209,6 @@ def mesh_from_sdf(
         marked |= edge & (signed_min < thr)
         if g_next == 1:
             padded, padded_mask, offset = _fine_level(sdf, vol, marked, r, lo, h, dtype, device)
-            vol, g = None, 1
             break
         up = torch.nn.functional.interpolate(torch.from_numpy(vol)[None, None], size=tuple(int(k) for k in n_next),
                                              mode="nearest")[0, 0].numpy()
