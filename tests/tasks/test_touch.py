@@ -131,3 +131,36 @@ def test_touch_ee_ranks_its_pool_by_the_ee_distance_without_the_sdf(wx200, oracl
     asked.clear()
     touch_any(counted, t.center_m, t.radius_m, opt)
     assert max(asked) == 64
+
+
+def test_the_search_adam_is_torch_adam_bit_for_bit():
+    """The descent's Adam (written out to avoid torch.optim's first-use import) gives exactly
+    torch.optim.Adam's values, with the learning rate changed every step and after the
+    pruning's selection of rows (their moments carried over)."""
+    from selfmodel.tasks.touch import _Adam
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(16, 4, generator=g, dtype=torch.float64)
+    a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    ref, ours = torch.optim.Adam([a], lr=0.05), _Adam(b)
+    for step in range(12):
+        lr = 0.05 * (0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * step / 12)))
+        target = torch.randn(a.shape, generator=g, dtype=torch.float64)
+        for p in (a, b):
+            p.grad = None
+            ((p - target) ** 2 * (1 + p.abs())).sum().backward()
+        for grp in ref.param_groups:
+            grp["lr"] = lr
+        ref.step()
+        ours.step(b, lr)
+        assert torch.equal(a, b), step
+        if step == 5:  # the pruning: keep some rows, with their moments
+            rows = torch.tensor([3, 0, 7, 11])
+            st = ref.state[a]
+            a = a.detach()[rows].clone().requires_grad_(True)
+            b = b.detach()[rows].clone().requires_grad_(True)
+            ref = torch.optim.Adam([a], lr=lr)
+            ref.state[a] = {"step": st["step"].clone(), "exp_avg": st["exp_avg"][rows].clone(),
+                            "exp_avg_sq": st["exp_avg_sq"][rows].clone()}
+            ours = ours.select(rows)
+    assert a.shape == (4, 4) and not torch.equal(a, x[[3, 0, 7, 11]])
