@@ -142,7 +142,7 @@ def test_the_search_adam_is_torch_adam_bit_for_bit():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(16, 4, generator=g, dtype=torch.float64)
     a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
-    ref, ours = torch.optim.Adam([a], lr=0.05), _Adam(b)
+    ref, ours = torch.optim.Adam([a], lr=0.05), _Adam.like(b)
     for step in range(12):
         lr = 0.05 * (0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * step / 12)))
         target = torch.randn(a.shape, generator=g, dtype=torch.float64)

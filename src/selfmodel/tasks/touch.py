@@ -184,11 +184,14 @@ class _Adam:
 
     BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 
-    def __init__(self, like: torch.Tensor, step: int = 0, exp_avg: torch.Tensor | None = None,
-                 exp_avg_sq: torch.Tensor | None = None) -> None:
-        self.t = step
-        self.exp_avg = torch.zeros_like(like, memory_format=torch.preserve_format) if exp_avg is None else exp_avg
-        self.exp_avg_sq = torch.zeros_like(like, memory_format=torch.preserve_format) if exp_avg_sq is None else exp_avg_sq
+    def __init__(self, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor, step: int = 0) -> None:
+        self.exp_avg, self.exp_avg_sq, self.t = exp_avg, exp_avg_sq, step
+
+    @classmethod
+    def like(cls, param: torch.Tensor) -> "_Adam":
+        """A fresh optimizer for ``param`` (zero moments, as torch's)."""
+        return cls(torch.zeros_like(param, memory_format=torch.preserve_format),
+                   torch.zeros_like(param, memory_format=torch.preserve_format))
 
     @torch.no_grad()
     def step(self, param: torch.Tensor, lr: float) -> None:
@@ -205,7 +208,7 @@ class _Adam:
 
     def select(self, rows: torch.Tensor) -> "_Adam":
         """The optimizer of the starts ``rows`` alone, each with its moments."""
-        return _Adam(self.exp_avg, self.t, self.exp_avg[rows].clone(), self.exp_avg_sq[rows].clone())
+        return _Adam(self.exp_avg[rows].clone(), self.exp_avg_sq[rows].clone(), self.t)
 
 
 def touch(
@@ -283,7 +286,7 @@ def touch(
             kp = torch.where(torch.isfinite(kp), kp, torch.full_like(kp, float("inf")))
             q0 = q0[torch.argsort(kp, stable=True)[: o.starts]]
     q = q0.clone().requires_grad_(True)
-    opt = _Adam(q)
+    opt = _Adam.like(q)
     # every start keeps the best joints it has visited (Adam may step away from a minimum);
     # ``active`` are the starts still descending (all of them until the pruning)
     best_q = q0.clone()
