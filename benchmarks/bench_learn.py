@@ -9,6 +9,15 @@ from pathlib import Path
 import numpy as np
 
 
+def one_thread() -> None:
+    """Score on one torch thread: the mesh and query times are figures of one core, and a second
+    thread beside another busy process makes them 5-25 times slower (measured: xarm6 mesh 4.2 s
+    and 0.15 M queries/s with the other core busy, against 0.8 s and 3.1 M)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _query_rate(model, n: int = 200_000, repeats: int = 3) -> float:
     import torch
 
@@ -151,6 +160,7 @@ def _robot(work: Path, data: Path, minutes: float, n_eval: int, snapshot_s: floa
             raise SystemExit(f"training failed (exit {code})")
     wall = time.perf_counter() - t
     res = {"dataset": str(data), "minutes": minutes, "eval_poses": n_eval, "train_wall_s": wall, "presets": {}}
+    one_thread()
     for preset, out in outs.items():
         ev = evaluate(out, data, EvalConfig(poses=n_eval), progress=True)
         model = LearnedSelfModel.load(out)

@@ -159,12 +159,13 @@ def _train(name: str, data: Path, st: Settings, work: Path) -> tuple[dict[str, P
 
 
 def _preset_result(run: Path, data: Path, st: Settings) -> dict:
-    from bench_learn import _query_rate
+    from bench_learn import _query_rate, one_thread
     from selfmodel.query.evaluate import EvalConfig, evaluate
     from selfmodel.query.learned import LearnedSelfModel
     from selfmodel.train.evidence import GAP_KIND_SIGNED
     from selfmodel.train.loop import rebuild_evidence
 
+    one_thread()
     bound = json.loads((run / "run.json").read_text()).get("bound")
     if bound is not None and bound.get("gap") != GAP_KIND_SIGNED:
         rebuild_evidence(run, data=data)  # a run whose bound was made by an earlier version
