@@ -162,12 +162,12 @@ def _preset_result(run: Path, data: Path, st: Settings) -> dict:
     from bench_learn import _query_rate, one_thread
     from selfmodel.query.evaluate import EvalConfig, evaluate
     from selfmodel.query.learned import LearnedSelfModel
-    from selfmodel.train.evidence import GAP_KIND_SIGNED
+    from selfmodel.train.evidence import GAP_KIND_CURRENT
     from selfmodel.train.loop import rebuild_evidence
 
     one_thread()
     bound = json.loads((run / "run.json").read_text()).get("bound")
-    if bound is not None and bound.get("gap") != GAP_KIND_SIGNED:
+    if bound is not None and bound.get("gap") != GAP_KIND_CURRENT:
         rebuild_evidence(run, data=data)  # a run whose bound was made by an earlier version
     ev = evaluate(run, data, EvalConfig(poses=st.eval_poses, resolution=st.resolution), progress=True)
     rec = json.loads((run / "run.json").read_text())

@@ -109,8 +109,8 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
     res = {"poses": poses, "minutes": minutes, "eval_poses": n_eval, "collect_s": collect_s, "variants": {}}
     for n in names:
         d = data[VARIANTS[n][0]]
-        from selfmodel.train.evidence import GAP_KIND_SIGNED
-        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") != GAP_KIND_SIGNED:
+        from selfmodel.train.evidence import GAP_KIND_CURRENT
+        if (json.loads((outs[n] / "run.json").read_text()).get("bound") or {}).get("gap") != GAP_KIND_CURRENT:
             from selfmodel.train.loop import rebuild_evidence
 
             rebuild_evidence(outs[n], data=d)  # a run whose bound was made by an earlier version

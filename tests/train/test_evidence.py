@@ -134,7 +134,8 @@ def test_the_bound_is_calibrated_per_distance_band():
     x_t, t_t = x.astype(np.float32), t.astype(np.float32)
     cover = {}
     for name, bands in (("pooled", ()), ("banded", (0.2, 0.5))):
-        c = EvidenceConfig(**{**cfg.__dict__, "distance_bands": bands, "signed_bands": False})
+        # as sampled (the even weights alone would also cover the far samples: the test below)
+        c = EvidenceConfig(**{**cfg.__dict__, "distance_bands": bands, "signed_bands": False, "even_distance": False})
         ev, info = calibrate(net, grids, lows, c, x_t, t_t, q, usable)
         xs, qs = torch.as_tensor(x_t[0][None]), torch.zeros(1, 1)
         d, g = gap(net, ev, xs, qs)
@@ -203,16 +204,18 @@ def test_inside_and_outside_are_calibrated_apart():
     assert res[True][2] < 0.5 * res[False][2]  # outside, the bound is the outside's own
 
 
-def test_unknown_samples_inside_bound_the_depth_and_are_calibrated_on():
+def test_unknown_samples_bound_the_depth_inside_and_the_distance_outside():
     t = np.array([0.01, -0.01, 0.03, -0.03, -0.2])
     unknown = np.array([False, False, True, True, True])
     cfg = EvidenceConfig(band=0.1)
-    # exact targets within the band, and the unknown inside one (its target bounds the depth);
-    # never an unknown one outside, nor one beyond the band
-    usable, depth = usable_samples(t, unknown, cfg)
-    assert usable.tolist() == [True, True, False, True, False] and depth.tolist() == [False, False, False, True, False]
-    usable, depth = usable_samples(t, unknown, EvidenceConfig(band=0.1, one_sided=False))
-    assert usable.tolist() == [True, True, False, False, False] and not depth.any()
+    # exact targets within the band, and the unknown ones within it, each one-sided (its target
+    # bounds the depth inside, the distance outside); never one beyond the band
+    usable, one = usable_samples(t, unknown, cfg)
+    assert usable.tolist() == [True, True, True, True, False] and one.tolist() == [False, False, True, True, False]
+    usable, one = usable_samples(t, unknown, EvidenceConfig(band=0.1, one_sided_outside=False))
+    assert usable.tolist() == [True, True, False, True, False] and one.tolist() == [False, False, False, True, False]
+    usable, one = usable_samples(t, unknown, EvidenceConfig(band=0.1, one_sided=False, one_sided_outside=False))
+    assert usable.tolist() == [True, True, False, False, False] and not one.any()
 
 
 def test_a_depth_bound_counts_only_where_the_belief_is_inside():
@@ -233,3 +236,54 @@ def test_a_depth_bound_counts_only_where_the_belief_is_inside():
     b = ev.bound(torch.zeros(2), torch.tensor([0.02, -0.02])).numpy()
     assert b[0] < 1e-3  # outside: only the exact samples (the unknown ones there are dropped)
     assert b[1] >= 0.03 - 1e-6  # inside: the depth bound's residual, 5 cm - 2 cm
+
+
+def test_outside_the_bound_is_calibrated_for_points_spread_evenly_over_the_distance():
+    """A belief whose distance falls short of the truth by a share of it (as a learned SDF's
+    does away from its surface), calibrated on samples most of which lie on or just off the
+    observed surface: as sampled, the bound covers the calibration samples but not points spread
+    evenly within the band, as a planner's queries about the body are; weighted evenly over the
+    distance, it covers those."""
+    net = _Ball((0.0, 0.0, -0.25), 0.3)
+    cfg = EvidenceConfig(voxel=0.01, margin=0.2, min_poses=1, band=0.1, bins=1, distance_bands=(), min_cell=10)
+    rng = np.random.default_rng(8)
+    grids, lows = _cap_evidence(net, cfg, rng)
+
+    def samples(P, S, even):
+        n = rng.normal(size=(P, S, 3)) * [0.1, 0.1, 0.0] + [0, 0, 1.0]
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        u = rng.uniform(size=(P, S))
+        d = (rng.uniform(0, 0.08, (P, S)) if even else
+             np.where(u < 0.7, 0.0, np.where(u < 0.9, rng.uniform(0, 0.01, (P, S)), rng.uniform(0, 0.08, (P, S)))))
+        x = (np.array([0.0, 0.0, -0.25]) + n * (0.3 + d)[..., None]).astype(np.float32)
+        return x, (d * rng.uniform(1.0, 1.4, (P, S))).astype(np.float32)  # the truth: up to 40% farther
+
+    x, t = samples(10, 2000, even=False)
+    xe, te = samples(1, 4000, even=True)
+    cover = {}
+    for even in (False, True):
+        ev, _ = calibrate(net, grids, lows, EvidenceConfig(**{**cfg.__dict__, "even_distance": even}), x, t,
+                          np.zeros((10, 1)), np.ones((10, 2000), bool))
+        for name, (xs, ts) in (("calibration", (x[0], t[0])), ("even", (xe[0], te[0]))):
+            d, g = gap(net, ev, torch.as_tensor(xs[None]), torch.zeros(1, 1))
+            cover[even, name] = float(np.mean(np.abs(d[0].numpy() - ts) <= ev.bound(g, d)[0].numpy()))
+    assert cover[False, "calibration"] > 0.93 and cover[False, "even"] < 0.85
+    assert cover[True, "even"] > 0.93
+
+
+def test_the_weighted_quantile_is_the_quantile_of_the_population_the_weights_make():
+    """Residuals 0..999, the first half each weighted 9 times the second's: the weighted 95%
+    quantile is that of the population with each residual repeated by its weight."""
+    from selfmodel.train.evidence import _quantile, even_distance_weights
+
+    r = np.arange(1000.0)
+    w = np.where(r < 500, 9.0, 1.0)
+    population = np.repeat(r, w.astype(int))
+    # (a little above it: the finite-sample correction, on the weights' effective number, 610)
+    assert np.quantile(population, 0.95) <= _quantile(r, w, 0.95) <= np.quantile(population, 0.955)
+    assert _quantile(r, None, 0.95) == 950.0  # unweighted: the finite-sample rank, ceil(1001 * 0.95) - 1
+    # even weights: each of the distance ranges weighs the same in all
+    t = np.r_[np.zeros(900), np.linspace(0.0005, 0.0995, 100)]  # none on an edge between ranges
+    we = even_distance_weights(t, 0.1, bins=10)
+    per_range = np.bincount(np.minimum((t / 0.01).astype(int), 9), weights=we, minlength=10)
+    assert np.allclose(per_range, per_range[0]) and np.isclose(we.mean(), 1.0)

@@ -67,6 +67,27 @@ evidence rebuilt, the same weights), coverage (mean bound) before -> after: wx20
 -> 97.4% (13.4), panda_hand 90.7% (11.7) -> 95.9% (14.6), a1 92.6% (10.8) -> 95.4% (18.9).
 Signed bands alone (exact targets only) cover 88.8% on the panda_hand.
 
+Outside, two more things (``EvidenceConfig.one_sided_outside``, ``even_distance``). The
+validation samples are drawn as training's are: a fifth of them are cloud points (target 0)
+and most of the rest lie within a few millimetres of the cloud, while a planner asks about points
+spread over the band. Within a band the error grows with the distance (a learned SDF falls short
+of the truth away from its surface; on the panda_hand the median shortfall at 1 cm was 1.3 mm,
+the 90th percentile 3.9 mm), so a band's quantile, dominated by its samples nearest the surface,
+fell short for the points farther out. And most outside samples 1-2 cm from the cloud are
+*unknown* (98% on the panda_hand: a sample must lie ``free_margin_m`` in front of a camera's
+depth to count as seen through), which left that range almost unsampled. So outside the belief
+the residuals are weighted to spread their targets evenly over the distance within the band
+(:func:`even_distance_weights`; a weighted conformal quantile), and an unknown sample outside the
+observed surface counts where the belief is outside too: its target, the distance to the
+nearest observed point, bounds the true distance from above (measured on the panda_hand, it was
+within 1 mm of the true distance for 95% of them), and the residual to it bounds the error of a
+belief that falls short. Measured on the Morphologies runs (4 test poses, points within 5 cm of
+the true body, the evidence rebuilt, the same weights), coverage outside the true body (mean
+bound outside) before -> after: panda_hand 92.4% (7.4 mm) -> 96.0% (7.1 mm), a1 92.5% (9.5 mm)
+-> 96.0% (11.9 mm), wx200 97.2% (4.6 mm) -> 98.0% (5.1 mm); overall 96.0 -> 97.9%, 95.2 ->
+97.2%, 97.6 -> 98.1%. Weighting inside too (where the unknown samples' depth bounds are the
+rare deep ones) doubled the a1's bound inside, to 52 mm: inside stays as sampled.
+
 Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to
 metres.
 
@@ -141,6 +162,14 @@ class EvidenceConfig:
     target, the distance to the nearest observed point, bounds the depth from above, so the
     residual to it bounds the error of a belief that is too shallow there; False: exact targets
     only (earlier versions)."""
+    even_distance: bool = True
+    """Weight the validation residuals so that their targets spread evenly over the signed
+    distance within the band (module docstring), as the points a planner asks about around the
+    body do; False: as sampled (most on the observed surface itself; earlier versions)."""
+    one_sided_outside: bool = True
+    """Also calibrate on the outside samples that no camera saw through, where the belief is
+    outside too (module docstring): their target, the distance to the nearest observed point,
+    bounds the distance from above; False: exact targets only outside (earlier versions)."""
 
 
 class Evidence(torch.nn.Module):
@@ -279,7 +308,14 @@ GAP_KIND_BANDS = GAP_KIND_SURFACE + "; calibrated per distance band; never below
 GAP_KIND_SIGNED = (GAP_KIND_BANDS + "; bands of the signed distance; unknown inside samples calibrated on as depth bounds"
                    " where the belief is inside too")
 """The same, inside and outside calibrated apart, on the unknown inside samples too
-(``EvidenceConfig.signed_bands``, ``one_sided``; the default)."""
+(``EvidenceConfig.signed_bands``, ``one_sided``)."""
+GAP_KIND_EVEN = (GAP_KIND_SIGNED + "; unknown outside samples calibrated on as distance bounds where the belief is outside"
+                 " too; outside, residuals weighted evenly over the distance")
+"""The same, on the unknown outside samples too, and outside with the residuals weighted evenly
+over the distance (``EvidenceConfig.one_sided_outside``, ``even_distance``; the default)."""
+GAP_KIND_CURRENT = GAP_KIND_EVEN
+"""What a run calibrated with the default settings records (a run that says otherwise was
+calibrated by an earlier version: :func:`selfmodel.train.loop.rebuild_evidence` makes it again)."""
 
 
 def _evidence_distance(evidence: Evidence, x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -389,36 +425,65 @@ def normal_quantile(coverage: float) -> float:
     return float(norm.ppf(0.5 + coverage / 2.0))
 
 
+def _quantile(r: np.ndarray, w: np.ndarray | None, coverage: float) -> float:
+    """The finite-sample ``coverage`` quantile of residuals ``r`` (weights ``w``: a weighted one,
+    its sample size the weights' effective number)."""
+    if w is None:
+        ri = np.sort(r)
+        rank = min(int(math.ceil((len(ri) + 1) * coverage)) - 1, len(ri) - 1)
+        return float(ri[rank])
+    o = np.argsort(r)
+    ri, wi = r[o], w[o]
+    n_eff = wi.sum() ** 2 / max(float((wi * wi).sum()), 1e-30)
+    level = min(coverage * (n_eff + 1) / n_eff, 1.0)
+    c = np.cumsum(wi) / wi.sum()
+    return float(ri[min(int(np.searchsorted(c, level - 1e-12)), len(ri) - 1)])
+
+
 def _bin_quantiles(r: np.ndarray, b: np.ndarray, bins: int, coverage: float, fallback: np.ndarray | None,
-                   min_count: int) -> np.ndarray:
+                   min_count: int, w: np.ndarray | None = None) -> np.ndarray:
     """Per gap bin (``b`` of each residual ``r``), the finite-sample ``coverage`` quantile of its
-    residuals, non-decreasing over the bins; a bin with fewer than ``min_count`` residuals takes
-    ``fallback``'s value (or, without one, the previous bin's; the first, the overall quantile)."""
+    residuals (weighted by ``w`` when given), non-decreasing over the bins; a bin with fewer than
+    ``min_count`` residuals takes ``fallback``'s value (or, without one, the previous bin's; the
+    first, the overall quantile)."""
     values = np.zeros(bins)
     for i in range(bins):
-        ri = np.sort(r[b == i])
-        if len(ri) < max(min_count, 1):
+        m = b == i
+        if m.sum() < max(min_count, 1):
             if fallback is not None:
                 values[i] = fallback[i]
             else:
-                values[i] = values[i - 1] if i else (float(np.quantile(r, coverage)) if len(r) else 0.0)
+                values[i] = values[i - 1] if i else (_quantile(r, w, coverage) if len(r) else 0.0)
             continue
-        rank = min(int(math.ceil((len(ri) + 1) * coverage)) - 1, len(ri) - 1)
-        values[i] = ri[rank]
+        values[i] = _quantile(r[m], None if w is None else w[m], coverage)
     return np.maximum.accumulate(values)
 
 
+def even_distance_weights(t: np.ndarray, band: float, bins: int = 20) -> np.ndarray:
+    """Weights (N,) that spread calibration samples of target distances ``t`` (>= 0) evenly over
+    [0, ``band``] (module docstring): the inverse of the count of samples in each of ``bins``
+    equal ranges of it (beyond, the last), normalised to a mean of 1."""
+    t = np.asarray(t, np.float64)
+    k = np.clip(np.floor(t / band * bins).astype(np.int64), 0, bins - 1)
+    counts = np.bincount(k, minlength=bins).astype(np.float64)
+    w = 1.0 / counts[k]
+    return w * (len(w) / w.sum()) if len(w) else w
+
+
 def usable_samples(t: np.ndarray, unknown: np.ndarray, cfg: EvidenceConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The validation samples the bound is calibrated on, and which of them only bound the
-    depth: targets ``t`` within ``cfg.band`` of the observed surface, exact ones, and with
+    """The validation samples the bound is calibrated on, and which of them are one-sided:
+    targets ``t`` within ``cfg.band`` of the observed surface, exact ones, and with
     ``cfg.one_sided`` the *unknown* ones (no camera saw through them, farther than the unseen
     band from the cloud) on the inside of the observed surface, whose target bounds the depth
-    from above (module docstring; :func:`calibrate` uses them where the belief is inside too).
-    Outside, an unknown target bounds nothing the bound needs: it is not used."""
+    from above; with ``cfg.one_sided_outside`` also the unknown ones on its outside, whose
+    target, the distance to the nearest observed point, bounds the distance from above (module
+    docstring; :func:`calibrate` uses a one-sided sample where the belief lies on its side too)."""
     t, unknown = np.asarray(t), np.asarray(unknown, bool)
     near = np.abs(t) < cfg.band
-    depth = unknown & (t < 0) & near if cfg.one_sided else np.zeros_like(unknown)
-    return (~unknown & near) | depth, depth
+    one = unknown & (t < 0) & near if cfg.one_sided else np.zeros_like(unknown)
+    if cfg.one_sided_outside:
+        one = one | (unknown & (t > 0) & near)
+    return (~unknown & near) | one, one
 
 
 @torch.no_grad()
@@ -434,7 +499,7 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     nothing about the belief's error)."""
     # the band set as queries will have it: beyond it, the gap is 0
     ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap, band=cfg.band)
-    res, gaps, dists = [], [], []
+    res, gaps, dists, targets = [], [], [], []
     for s in range(len(x)):
         m = usable[s]
         if not m.any():
@@ -442,8 +507,11 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         xs = torch.as_tensor(x[s][m][None], dtype=torch.float32)
         qs = torch.as_tensor(q[s][None], dtype=torch.float32)
         d, g = gap(net, ev, xs, qs)
-        keep = np.ones(int(m.sum()), bool) if depth_bounds is None else ~depth_bounds[s][m] | (d[0].numpy() < 0)
+        # a one-sided target counts where the belief lies on its side of the surface too
+        keep = (np.ones(int(m.sum()), bool) if depth_bounds is None
+                else ~depth_bounds[s][m] | (np.sign(d[0].numpy()) == np.sign(t[s][m])))
         res.append((d[0] - torch.as_tensor(t[s][m], dtype=torch.float32)).abs().numpy()[keep])
+        targets.append(np.asarray(t[s][m], np.float64)[keep])
         gaps.append(g[0].numpy()[keep])
         dists.append((d[0].numpy() if cfg.signed_bands else d[0].abs().numpy())[keep])
     r = np.concatenate(res) if res else np.zeros(0)
@@ -462,8 +530,16 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
         edges = np.concatenate([[0.0], qs[1:-1], [max(float(g.max()), 1e-6)]]) if len(qs) > 2 else np.array([0.0, max(float(g.max()), 1e-6)])
         b = np.clip(np.searchsorted(edges[1:-1], g, side="left"), 0, len(edges) - 2)
         j = np.searchsorted(dist_edges[1:-1], a, side="right")
+        # outside the belief (the bands of a positive predicted distance), the residuals weighted
+        # so that their targets spread evenly over the distance (module docstring)
+        w = None
+        if cfg.even_distance:
+            out = dist_edges[j] >= 0
+            w = np.ones(len(r))
+            w[out] = even_distance_weights(np.abs(np.concatenate(targets))[out], cfg.band)
         pooled = _bin_quantiles(r, b, len(edges) - 1, cfg.coverage, None, 0)
-        values = np.stack([_bin_quantiles(r[j == k], b[j == k], len(edges) - 1, cfg.coverage, pooled, cfg.min_cell)
+        values = np.stack([_bin_quantiles(r[j == k], b[j == k], len(edges) - 1, cfg.coverage, pooled, cfg.min_cell,
+                                          None if w is None or dist_edges[k] < 0 else w[j == k])
                            for k in range(len(dist_edges) - 1)])
     ev = Evidence(grids, lows, cfg.voxel, torch.as_tensor(edges), torch.as_tensor(values), surface_gap=cfg.surface_gap,
                   band=cfg.band, dist_edges=torch.as_tensor(dist_edges), gap_floor=cfg.gap_floor)
@@ -477,11 +553,17 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     info["systematic"] = float(systematic)
     info["band"] = float(cfg.band)
     info["inside_band"] = float(inside_band) if math.isfinite(inside_band) else None
+    signed = GAP_KIND_SIGNED
+    if cfg.one_sided_outside and cfg.even_distance:
+        signed = GAP_KIND_EVEN
+    elif cfg.one_sided_outside or cfg.even_distance:
+        signed = GAP_KIND_SIGNED + (f"; unknown outside samples {'used' if cfg.one_sided_outside else 'not used'}; "
+                                    f"outside residuals {'weighted evenly over the distance' if cfg.even_distance else 'as sampled'}")
     info["gap"] = GAP_KIND if not cfg.surface_gap else (
-        (GAP_KIND_SIGNED if cfg.signed_bands and cfg.one_sided else GAP_KIND_BANDS)
+        (signed if cfg.signed_bands and cfg.one_sided else GAP_KIND_BANDS)
         if cfg.distance_bands and cfg.gap_floor else GAP_KIND_SURFACE)
     return ev, info
 
 
-__all__ = ["GAP_KIND_BANDS", "GAP_KIND_SIGNED", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap",
+__all__ = ["GAP_KIND_BANDS", "GAP_KIND_CURRENT", "GAP_KIND_EVEN", "GAP_KIND_SIGNED", "Evidence", "EvidenceConfig", "build_evidence", "calibrate", "gap",
            "usable_samples"]
