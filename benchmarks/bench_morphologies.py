@@ -360,6 +360,14 @@ def render(r: dict) -> str:
          lambda n: f"{_num(S(n, 'fast', 'unseen_abs_sdf'), '{:.1f}', 1e3)} / {_num(S(n, 'fast', 'seen_abs_sdf'), '{:.1f}', 1e3)}",
          "issue 10: kuka unseen <= 6 mm"),
         ("Occupancy IoU", lambda n: _num(S(n, "fast", "iou"), "{:.3f}"), "oracle 1"),
+        ("Error bound coverage within 5 cm of the true surface, all (seen / unseen surface)",
+         lambda n: (f"{_num(S(n, 'fast', 'bound_coverage'), '{:.1f}%', 100)} ({_num(S(n, 'fast', 'bound_coverage_seen'), '{:.1f}%', 100)}"
+                    f" / {_num(S(n, 'fast', 'bound_coverage_unseen'), '{:.1f}%', 100)})"), "issue 10: >= 95%"),
+        ("Error bound coverage outside / inside the true body; true distance >= predicted - bound, outside",
+         lambda n: (f"{_num(S(n, 'fast', 'bound_coverage_outside'), '{:.1f}%', 100)} / {_num(S(n, 'fast', 'bound_coverage_inside'), '{:.1f}%', 100)}"
+                    f"; {_num(S(n, 'fast', 'bound_safe_outside'), '{:.1f}%', 100)}"), "outside: what a planner asks about"),
+        ("Mean bound, all / outside the true body (mm)",
+         lambda n: f"{_num(S(n, 'fast', 'bound_mean'), '{:.1f}', 1e3)} / {_num(S(n, 'fast', 'bound_mean_outside'), '{:.1f}', 1e3)}", "—"),
         ("SDF queries per second (one pose, 200k uniform points)", lambda n: _num(P(n, "fast", "queries_per_s"), "{:.2f} M", 1e-6),
          f">= {TARGETS['queries_per_s'] / 1e6:g} M"),
         ("Belief mesh time per pose (s)", lambda n: _num(S(n, "fast", "mesh_seconds"), "{:.2f}"), f"<= {TARGETS['mesh_s']:g} s"),
