@@ -81,11 +81,16 @@ the residuals are weighted to spread their targets evenly over the distance with
 observed surface counts where the belief is outside too: its target, the distance to the
 nearest observed point, bounds the true distance from above (measured on the panda_hand, it was
 within 1 mm of the true distance for 95% of them), and the residual to it bounds the error of a
-belief that falls short. Measured on the Morphologies runs (4 test poses, points within 5 cm of
-the true body, the evidence rebuilt, the same weights), coverage outside the true body (mean
-bound outside) before -> after: panda_hand 92.4% (7.4 mm) -> 96.0% (7.1 mm), a1 92.5% (9.5 mm)
--> 96.0% (11.9 mm), wx200 97.2% (4.6 mm) -> 98.0% (5.1 mm); overall 96.0 -> 97.9%, 95.2 ->
-97.2%, 97.6 -> 98.1%. Weighting inside too (where the unknown samples' depth bounds are the
+belief that falls short. Measured by ``make bench`` Morphologies (10 test poses, points within
+5 cm of the true body, the evidence rebuilt, the same weights), coverage outside the true body
+(mean bound outside) before -> after: kuka_iiwa 94.5% (7.4 mm) -> 97.3% (8.0 mm), xarm6 92.8%
+(7.6) -> 97.7% (9.3), panda_hand 92.2% (7.3) -> 96.2% (9.1), a1 92.8% (9.5) -> 96.8% (12.5);
+overall 96.7 -> 97.8%, 95.2 -> 97.4%, 95.8 -> 97.5%, 95.5 -> 97.7%; on the wx200 (4 test poses)
+97.2% (4.6 mm) -> 98.0% (5.1 mm). The design came from where the old bound missed on 4 test
+poses of the panda_hand and the a1, and its choices (every unknown sample outside rather than
+those within the free margin, the weights outside only) were compared on those poses, so these
+figures are not fully held out; on noisy wx200 data (400 poses, 4 minutes) the bound was 99.8%
+either way. Weighting inside too (where the unknown samples' depth bounds are the
 rare deep ones) doubled the a1's bound inside, to 52 mm: inside stays as sampled.
 
 Everything is in network units; :class:`selfmodel.query.learned.LearnedSelfModel` converts to
@@ -163,9 +168,10 @@ class EvidenceConfig:
     residual to it bounds the error of a belief that is too shallow there; False: exact targets
     only (earlier versions)."""
     even_distance: bool = True
-    """Weight the validation residuals so that their targets spread evenly over the signed
-    distance within the band (module docstring), as the points a planner asks about around the
-    body do; False: as sampled (most on the observed surface itself; earlier versions)."""
+    """Outside the belief, weight the validation residuals so that their targets spread evenly
+    over the distance within the band (module docstring), as the points a planner asks about
+    around the body do; False: as sampled (most on the observed surface itself; earlier
+    versions)."""
     one_sided_outside: bool = True
     """Also calibrate on the outside samples that no camera saw through, where the belief is
     outside too (module docstring): their target, the distance to the nearest observed point,
@@ -494,9 +500,11 @@ def calibrate(net, grids: list, lows: torch.Tensor, cfg: EvidenceConfig, x: np.n
     q (P, dof); ``usable`` (P, S) marks the samples whose target is trusted (signed targets
     within ``cfg.band`` of the observed surface). ``inside_band``: the depth (network units)
     to which training's inside targets were exact distances (module docstring). ``depth_bounds``
-    (P, S): the usable samples whose target only bounds the depth (:func:`usable_samples`); they
-    count where the belief is inside too (elsewhere the target's sign, a normal's guess, says
-    nothing about the belief's error)."""
+    (P, S): the usable samples whose target is one-sided, a bound on the depth inside or on the
+    distance outside (:func:`usable_samples`); they count where the belief lies on the target's
+    side too (elsewhere the target's sign, a normal's guess, says nothing about the belief's
+    error). Outside the belief, with ``cfg.even_distance``, the residuals are weighted by
+    :func:`even_distance_weights`."""
     # the band set as queries will have it: beyond it, the gap is 0
     ev = Evidence(grids, lows, cfg.voxel, torch.zeros(2), torch.zeros(1), surface_gap=cfg.surface_gap, band=cfg.band)
     res, gaps, dists, targets = [], [], [], []
