@@ -11,8 +11,9 @@ import numpy as np
 
 def one_thread() -> None:
     """Score on one torch thread: the mesh and query times are figures of one core, and a second
-    thread beside another busy process makes them 5-25 times slower (measured: xarm6 mesh 4.2 s
-    and 0.15 M queries/s with the other core busy, against 0.8 s and 3.1 M)."""
+    thread beside another busy process makes them 5-25 times slower (measured on the same xarm6
+    weights and host: mesh 4.2 s and 0.15 M queries/s with two threads and the other core busy,
+    against 0.47 s and 2.8 M on one thread)."""
     import torch
 
     torch.set_num_threads(1)
