@@ -164,3 +164,34 @@ def test_the_search_adam_is_torch_adam_bit_for_bit():
                             "exp_avg_sq": st["exp_avg_sq"][rows].clone()}
             ours = ours.select(rows)
     assert a.shape == (4, 4) and not torch.equal(a, x[[3, 0, 7, 11]])
+
+
+def test_each_task_fills_only_the_settings_left_unset(wx200):
+    """Starts, pool and early stop left at None take the task's own (touch-any, touch-EE, avoid
+    differ); a value the caller sets is kept; a bad task or value is refused."""
+    from selfmodel.tasks.touch import TASK_DEFAULTS
+
+    pools = []
+
+    class Counting(DifferentiableOracle):
+        def _sdf(self, p_world, q):
+            pools.append(int(q.shape[0]))
+            return super()._sdf(p_world, q)
+
+    counted = Counting(wx200)
+    t = make_tasks(wx200, 1, seed=3, kind="any")[0]
+    res = touch_any(counted, t.center_m, t.radius_m, TouchOptions(iterations=2))
+    assert (pools[0], res.starts) == (TASK_DEFAULTS["any"]["pool"], TASK_DEFAULTS["any"]["starts"])
+    pools.clear()
+    res = touch_any(counted, t.center_m, t.radius_m, TouchOptions(starts=8, pool=40, iterations=2))
+    assert (pools[0], res.starts) == (40, 8)
+    res = touch_ee(counted, t.center_m, t.radius_m, ee=counted.ee_position, options=TouchOptions(iterations=2))
+    assert res.starts == TASK_DEFAULTS["ee"]["starts"] != TASK_DEFAULTS["any"]["starts"]
+    avoid = TouchOptions(starts=8).for_task("avoid")
+    assert (avoid.starts, avoid.pool, avoid.early_stop_m) == (8, TASK_DEFAULTS["avoid"]["pool"],
+                                                              TASK_DEFAULTS["avoid"]["early_stop_m"])
+    for bad in ({"pool": 0}, {"early_stop_m": float("nan")}, {"early_stop_m": -1.0}):
+        with pytest.raises(SelfModelError):
+            TouchOptions(**bad)
+    with pytest.raises(SelfModelError):
+        TouchOptions().for_task("jump")

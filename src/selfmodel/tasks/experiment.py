@@ -144,7 +144,7 @@ def run_touch_any(subject: Subject, n: int = 100, seed: int = 0, options: TouchO
                "ours": _stats([r["error_m"] for r in rows]), "seconds": _stats([r["seconds"] for r in rows]),
                "touched": sum(r["status"] == "touched" for r in rows),
                "within_5mm": sum(r["error_m"] <= 0.005 for r in rows)}
-    return {"kind": "touch-any", "subject": subject.label, "n": n, "seed": seed, "options": options.__dict__,
+    return {"kind": "touch-any", "subject": subject.label, "n": n, "seed": seed, "options": options.for_task("any").__dict__,
             "summary": summary, "rows": rows}
 
 
@@ -187,7 +187,7 @@ def run_touch_ee(subject: Subject, n: int = 100, seed: int = 0, options: TouchOp
                 y = np.array([r["methods"][name]["error_m"] for r in rows])
                 slope, icpt = np.polyfit(x, y, 1)
                 fits[name] = {"slope": float(slope), "intercept_m": float(icpt)}
-    return {"kind": "touch-ee", "subject": subject.label, "n": n, "seed": seed, "options": options.__dict__,
+    return {"kind": "touch-ee", "subject": subject.label, "n": n, "seed": seed, "options": options.for_task("ee").__dict__,
             "sweep": [list(s) for s in sweep], "summary": summary, "generalization_fits": fits, "rows": rows}
 
 
@@ -208,7 +208,7 @@ def run_avoid(subject: Subject, n: int = 100, seed: int = 0, options: TouchOptio
     if gt.box_distance(q_home, box)[0] <= 0:
         raise SelfModelError("the obstacle overlaps the robot at the home pose (its start): move or shrink it")
     out = {"kind": "avoid", "subject": subject.label, "n": n, "seed": seed, "planner": planner,
-           "obstacle": box.to_dict(), "obstacle_points": int(len(pts)), "options": options.__dict__, "rules": {}}
+           "obstacle": box.to_dict(), "obstacle_points": int(len(pts)), "options": options.for_task("avoid").__dict__, "rules": {}}
     for rule in rules:
         t0 = time.perf_counter()
         checker = CollisionChecker(subject.model, pts, rule=rule, margin_m=margin_m, tau=tau, bound_floor_m=bound_floor_m)

@@ -534,7 +534,7 @@ def avoid(
         # the belief puts the start within the margin: leave it under a reduced margin first
         q_first, qs = qs, None
         qs, escape_m = escape_start(checker, q_first, seed)
-    topt = touch_options or TouchOptions()
+    topt = (touch_options or TouchOptions()).for_task("avoid")
     search = topt if topt.early_stop_m <= 0 else replace(
         topt, early_stop_m=max(topt.early_stop_m, goal_tolerance_m), early_stop_count=max(topt.early_stop_count, int(min_goals)))
     goal = touch(model, center_m, radius_m, ee=ee, lambda_ee=lambda_ee, lambda_sdf=lambda_sdf,

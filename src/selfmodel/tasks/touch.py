@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -55,12 +55,14 @@ from .geometry import check_center, check_radius, home_pose, sphere_surface_poin
 class TouchOptions:
     """Settings of the joint-space descent."""
 
-    starts: int = 64
+    starts: int | None = None
     """Initial joint sets optimized at once: the best of ``pool`` by what ranks the answers
-    (touch-any: the objective; touch-EE: the predicted EE distance, which needs no SDF)."""
-    pool: int = 256
+    (touch-any: the objective; touch-EE: the predicted EE distance, which needs no SDF). None:
+    the task's own (:data:`TASK_DEFAULTS`: touch-any 16, touch-EE 64, avoid's goal search 32)."""
+    pool: int | None = None
     """Joint sets drawn (the home pose and seeded uniform draws) and scored once, without
-    gradients, to choose the ``starts`` (a pool no larger than ``starts``: all of them start)."""
+    gradients, to choose the ``starts`` (a pool no larger than ``starts``: all of them start).
+    None: the task's own (touch-any 512, touch-EE 256, avoid's goal search 1024)."""
     iterations: int = 150
     """Adam steps at most (the paper: 500)."""
     lr: float = 0.05
@@ -69,9 +71,10 @@ class TouchOptions:
     """Points on the sphere's surface where the SDF is queried."""
     tolerance_m: float = 0.005
     """Predicted distance above which the answer is reported 'unreachable'."""
-    early_stop_m: float = 2e-4
+    early_stop_m: float | None = None
     """Stop once the best start's predicted distance is below this (checked after every step;
-    the ``feasible`` test only when the set of close starts has changed); 0: never."""
+    the ``feasible`` test only when the set of close starts has changed); 0: never. None: the
+    task's own (touch-any 0.5 mm, touch-EE 0.2 mm; avoid: its ``goal_tolerance_m``)."""
     early_stop_count: int = 1
     """... once this many starts are that close (and, with ``feasible``, pass the test): the
     avoid task asks for several, as goals for its planner."""
@@ -88,6 +91,14 @@ class TouchOptions:
     seed: int = 0
     """Seed of the initial joint sets."""
 
+    def for_task(self, task: str) -> "TouchOptions":
+        """These options with every setting left at None filled by ``task``'s own
+        (:data:`TASK_DEFAULTS`; ``task``: 'any', 'ee' or 'avoid')."""
+        if task not in TASK_DEFAULTS:
+            raise SelfModelError(f"touch task must be one of {sorted(TASK_DEFAULTS)}; got {task!r}")
+        fill = {k: v for k, v in TASK_DEFAULTS[task].items() if getattr(self, k) is None}
+        return replace(self, **fill) if fill else self
+
     def __post_init__(self) -> None:
         for name in ("keep", "prune_after"):
             v = getattr(self, name)
@@ -95,6 +106,8 @@ class TouchOptions:
                 raise SelfModelError(f"touch option {name} must be an integer >= 0; got {v!r}")
         for name in ("starts", "pool", "iterations", "points", "early_stop_count"):
             v = getattr(self, name)
+            if v is None and name in TASK_DEFAULTS["any"]:
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise SelfModelError(f"touch option {name} must be a positive integer; got {v!r}")
         for name in ("lr", "tolerance_m"):
@@ -103,8 +116,22 @@ class TouchOptions:
                 raise SelfModelError(f"touch option {name} must be a positive number; got {v!r}")
         if not (isinstance(self.newton_m, (int, float)) and math.isfinite(self.newton_m) and self.newton_m >= 0):
             raise SelfModelError(f"touch option newton_m must be >= 0; got {self.newton_m!r}")
-        if not (math.isfinite(self.early_stop_m) and self.early_stop_m >= 0):
+        if self.early_stop_m is not None and not (isinstance(self.early_stop_m, (int, float)) and not isinstance(
+                self.early_stop_m, bool) and math.isfinite(self.early_stop_m) and self.early_stop_m >= 0):
             raise SelfModelError(f"touch option early_stop_m must be >= 0; got {self.early_stop_m!r}")
+
+
+#: Each task's own starts, pool and early stop (where :class:`TouchOptions` leaves them None).
+#: Measured on the wx200 fast model (40 touch-any and 20 avoid tasks of seed 777, one thread,
+#: busy host; the benchmarks use seed 0): touch-any with 16 of 512 and a 0.5 mm stop, mean 0.151 ->
+#: 0.093 s against 64 of 256 and 0.2 mm, true error 0.94 -> 0.72 mm; avoid's goal search with 32
+#: of 1024, mean 0.42 -> 0.33 s, 20 of 20 proposed and collision-free either way. Touch-EE keeps 64 of
+#: 256 (its pool is ranked without the SDF, so a larger pool buys little).
+TASK_DEFAULTS: dict[str, dict] = {
+    "any": {"starts": 16, "pool": 512, "early_stop_m": 5e-4},
+    "ee": {"starts": 64, "pool": 256, "early_stop_m": 2e-4},
+    "avoid": {"starts": 32, "pool": 1024, "early_stop_m": 2e-4},
+}
 
 
 @dataclass
@@ -249,7 +276,7 @@ def touch(
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     if lo.shape != (model.dof,) or hi.shape != (model.dof,):
         raise SelfModelError(f"joint limits must have {model.dof} values each")
-    o = options
+    o = options.for_task("any" if lambda_ee == 0 else "ee")
     t0 = time.perf_counter()
     dtype = torch.float64 if model.compute_dtype == torch.float64 else torch.float32
     dev = model.device
