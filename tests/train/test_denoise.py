@@ -1,6 +1,7 @@
 """Denoising the clouds along the cameras' rays before the training targets are made."""
 
 import numpy as np
+import pytest
 
 from selfmodel.collect.rig import CameraConfig
 from selfmodel.train.samples import KIND_TARGET, SampleConfig, denoise_along_rays, pose_samples
@@ -160,6 +161,8 @@ def test_training_skips_the_fits_on_a_clean_cloud_and_records_why(box_arm_datase
     rec = read_run(train(box_arm_dataset, tmp_path / "clean", cfg, progress=False))
     noise = rec["depth_noise"]
     assert noise["estimated_m"] < 0.003 and noise["denoised"] is False
+    s = cfg.fast.samples  # the free-space margin tied to that estimate
+    assert noise["free_margin_m"] == pytest.approx(max(s.free_margin_min_m, s.free_margin_noise * noise["estimated_m"]), abs=1e-6)
     always = replace(cfg, fast=replace(cfg.fast, samples=replace(cfg.fast.samples, denoise_min_noise_m=0.0)))
     rec = read_run(train(box_arm_dataset, tmp_path / "always", always, progress=False))
     assert rec["depth_noise"]["denoised"] is True

@@ -218,7 +218,7 @@ def test_the_free_space_test_looks_from_the_corrected_cameras(noisy):
     from scipy.spatial.transform import Rotation
 
     from selfmodel.query.oracle import OracleSelfModel
-    from selfmodel.train.samples import SampleConfig, corrected_camera_poses, pose_samples
+    from selfmodel.train.samples import SampleConfig, corrected_camera_poses, free_margin, pose_samples
 
     ds, sim, pivot, _ = noisy
     cams = RigConfig.from_dict(ds.manifest["rig"]).cameras
@@ -240,5 +240,5 @@ def test_the_free_space_test_looks_from_the_corrected_cameras(noisy):
         x, tg, kind, _ = pose_samples(pose.points_m, pose.normals, lo, hi, cfg, np.random.default_rng(int(i)), cams,
                                       C.astype(int), (w, t, pivot))
         true = np.asarray(oracle.sdf(x, pose.joints_rad))
-        free = tg > cfg.free_margin_m  # made positive by the free-space test or far outside anyway
+        free = tg > free_margin(cfg, None)  # made positive by the free-space test or far outside anyway
         assert (true[free] > -0.003).mean() > 0.995

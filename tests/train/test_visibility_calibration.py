@@ -87,3 +87,42 @@ def test_camera_corrections_undo_a_known_calibration_error():
     err = calibration_errors(calib.to_record(1.0, pivot), truth)
     assert all(r["rotation_left_deg"] < 1e-4 and r["shift_left_mm"] < 1e-3 for r in err["cameras"])
     assert all(r["true_shift_mm"] > 0.1 for r in err["cameras"])
+
+
+def test_a_margin_tied_to_the_noise_sees_through_more_free_space_and_none_of_the_body(box_arm_dataset):
+    """The free-space margin of a clean cloud (its noise estimate small: the smallest margin)
+    labels more of the samples 1-3 cm outside the true body as seen through than the fixed 15 mm
+    did, and no more samples inside the body as outside (checked against the exact oracle)."""
+    from selfmodel.train.samples import FALLBACK_FREE_MARGIN_M, free_margin
+
+    ds = Dataset(box_arm_dataset)
+    oracle = OracleSelfModel(ds.robot)
+    tied = free_margin(SampleConfig(), 0.0005)
+    assert tied == SampleConfig().free_margin_min_m < FALLBACK_FREE_MARGIN_M
+    unknown, wrong = {}, {}
+    for m in (FALLBACK_FREE_MARGIN_M, tied):
+        u, w = [], 0
+        for i in range(6):
+            pose, (x, t, kind, _) = _samples(ds, i, free_margin_m=m)
+            d = np.asarray(oracle.sdf(x, pose.joints_rad))
+            band = (d > 0.01) & (d < 0.03)
+            u.append(kind[band] == KIND_BOUND)
+            w += int(np.sum((kind == KIND_TARGET) & (t > 0) & (d < -0.002)))
+        unknown[m], wrong[m] = np.concatenate(u).mean(), w
+    assert unknown[tied] < 0.8 * unknown[FALLBACK_FREE_MARGIN_M], unknown
+    assert wrong[tied] <= wrong[FALLBACK_FREE_MARGIN_M] + 2, wrong
+
+
+def test_the_free_margin_follows_the_noise_estimate_or_the_setting():
+    from selfmodel.errors import SelfModelError
+    from selfmodel.train.samples import FALLBACK_FREE_MARGIN_M, free_margin
+
+    cfg = SampleConfig()
+    assert free_margin(cfg, None) == FALLBACK_FREE_MARGIN_M  # no estimate: the cautious margin
+    assert free_margin(cfg, 0.0043) == pytest.approx(cfg.free_margin_noise * 0.0043)  # noisy depth
+    assert free_margin(cfg, 0.0001) == cfg.free_margin_min_m
+    assert free_margin(SampleConfig(free_margin_m=0.02), 0.0043) == 0.02  # a set margin wins
+    for bad in ({"free_margin_m": -0.01}, {"free_margin_noise": float("nan")}, {"zbuffer_width": 0},
+                {"free_margin_min_m": True}):
+        with pytest.raises(SelfModelError, match="sample setting"):
+            SampleConfig(**bad)

@@ -74,8 +74,9 @@ spread over the band. Within a band the error grows with the distance (a learned
 of the truth away from its surface; on the panda_hand the median shortfall at 1 cm was 1.3 mm,
 the 90th percentile 3.9 mm), so a band's quantile, dominated by its samples nearest the surface,
 fell short for the points farther out. And most outside samples 1-2 cm from the cloud are
-*unknown* (98% on the panda_hand: a sample must lie ``free_margin_m`` in front of a camera's
-depth to count as seen through), which left that range almost unsampled. So outside the belief
+*unknown* (98% on the panda_hand with the fixed 15 mm margin of the time: a sample must lie
+``free_margin_m`` in front of a camera's depth to count as seen through; the margin now follows the
+depth noise, see :func:`~.samples.free_margin`), which left that range almost unsampled. So outside the belief
 the residuals are weighted to spread their targets evenly over the distance within the band
 (:func:`even_distance_weights`; a weighted conformal quantile), and an unknown sample outside the
 observed surface counts where the belief is outside too: its target, the distance to the

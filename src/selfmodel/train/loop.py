@@ -47,7 +47,7 @@ from .distributed import Distributed
 from .calibration import CameraCalibration
 from .registration import RegistrationConfig, start_calibration
 from .evidence import EvidenceConfig, build_evidence, calibrate, normal_quantile, systematic_sigma, usable_samples
-from .samples import KIND_BOUND, SampleConfig, pose_samples
+from .samples import KIND_BOUND, SampleConfig, free_margin, pose_samples
 
 
 @dataclass(frozen=True)
@@ -221,7 +221,7 @@ class _FastData:
         has_ids = bool(cameras) and ds.has_camera_ids
         lo, hi = ds.bounds_m
         self.noise_m = None
-        if cfg.denoise and has_ids and len(idx):
+        if (cfg.denoise or cfg.free_margin_m is None) and has_ids and len(idx):
             # how noisy is the depth? the same fits on a few poses (a clean cloud skips them)
             from .samples import denoise_along_rays
 
@@ -232,6 +232,9 @@ class _FastData:
                                             for k in range(len(few))]))
             if self.noise_m < cfg.denoise_min_noise_m:
                 cfg = replace(cfg, denoise=False, fit_normals=False)
+        # the free-space margin, tied to that noise (a fixed one where it is unknown)
+        cfg = replace(cfg, free_margin_m=free_margin(cfg, self.noise_m))
+        self.free_margin_m = cfg.free_margin_m
         self.denoised = bool(cfg.denoise and has_ids)
         self.corrections = corrections if has_ids else None
         chunk = 64
@@ -499,7 +502,8 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
         data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress, corr)
         data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False, corr)
         if data_tr.noise_m is not None:  # what the targets were made from (see SampleConfig.denoise)
-            record["depth_noise"] = {"estimated_m": round(data_tr.noise_m, 6), "denoised": data_tr.denoised}
+            record["depth_noise"] = {"estimated_m": round(data_tr.noise_m, 6), "denoised": data_tr.denoised,
+                                     "free_margin_m": round(data_tr.free_margin_m, 6)}
     else:
         data_tr = _PaperData(ds, train_idx[dist.rank :: dist.world], norm)
         data_va = _PaperData(ds, val_idx, norm)
