@@ -130,9 +130,9 @@ def free_margin(cfg: SampleConfig, noise_m: float | None) -> float:
     and 160-pixel z-buffers, 77-96% of the outside samples 1-2 cm from the true surface were
     *unknown* on clean clouds (wx200, panda_hand), so the training asked only ``0 <= sdf <= t``
     there and the belief fell short of the distance (the panda's p90 shortfall 3.9 mm at 1 cm).
-    Measured against the exact oracle (8 poses, 8,000 samples each, half near the cloud): on clean wx200 clouds, 6 mm and 320 pixels see through 96% of the samples 1-2
-    cm outside (15 mm and 160 pixels: 12%), and no sample inside the body is seen through either
-    way; on D435-like noisy wx200 clouds (noise 4.0-4.5 mm, calibration errors not corrected),
+    Measured against the exact oracle (8 poses, 8,000 samples each, half near the cloud): on
+    clean wx200 clouds, 6 mm and 320 pixels see through 96% of the samples 1-2 cm outside (15 mm
+    and 160 pixels: 12%), and no sample inside the body is seen through either way; on D435-like noisy wx200 clouds (noise 4.0-4.5 mm, calibration errors not corrected),
     15 mm and 320 pixels see through 40% (160 pixels: 3%) and 9 of 35,193 samples seen through
     lie inside the body. Trained with 6 mm and 320 pixels against 15 mm and 160 (fast preset, 7
     min side by side on one core each, 8 test poses): the SDF error 1-5 cm from the body 5.9 ->
