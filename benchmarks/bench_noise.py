@@ -51,6 +51,20 @@ def _finished(run: Path, minutes: float) -> bool:
     return bool(rec.get("status", {}).get("done")) and tc.minutes == minutes and tc.steps is None
 
 
+def _noise_cell(V: dict):
+    """The run's estimated depth noise and the free-space margin of its targets (run.json's
+    ``depth_noise``; runs before 2026-12-21 recorded no margin: a fixed 15 mm)."""
+
+    def cell(n: str) -> str:
+        dn = V[n].get("depth_noise") or {}
+        if "estimated_m" not in dn:
+            return "—"
+        m = dn.get("free_margin_m")
+        return f"{dn['estimated_m'] * 1e3:.1f} / " + (f"{m * 1e3:.1f}" if m is not None else "15 (fixed)")
+
+    return cell
+
+
 def _datasets(work: Path, poses: int) -> dict[str, Path]:
     from selfmodel.data.collect_job import collect_dataset, rig_for
     from selfmodel.robots import load_robot
@@ -118,7 +132,7 @@ def measure(work: Path, poses: int = 2000, minutes: float = 15.0, n_eval: int = 
         rec = json.loads((outs[n] / "run.json").read_text())
         res["variants"][n] = {"dataset": str(d), "overrides": VARIANTS[n][1], "summary": ev["summary"],
                               "train_status": rec["status"], "bound": rec.get("bound"),
-                              "cameras": _camera_report(outs[n], d)}
+                              "depth_noise": rec.get("depth_noise"), "cameras": _camera_report(outs[n], d)}
     from selfmodel.data import Dataset
     from selfmodel.query.evaluate import oracle_reference
 
@@ -178,6 +192,7 @@ def render(r: dict) -> str:
         ("Mean bound (seen / unseen, mm)",
          lambda n: f"{cell(n, 'bound_mean')} ({cell(n, 'bound_mean_seen')} / {cell(n, 'bound_mean_unseen')})", "—"),
         ("Nearest-neighbour baseline, to the true mesh (mm)", lambda n: cell(n, "nn_chamfer_true", fmt="{:.1f}"), "paper's baseline"),
+        ("Depth noise the fits estimate / free-space margin it sets (mm)", _noise_cell(V), "the margin: 3x the noise, >= 6 mm"),
         ("Training steps in the budget", lambda n: f"{V[n]['train_status']['step']:,}", "—"),
         ("Preparation before the budget (s)", lambda n: f"{V[n]['train_status'].get('prep_seconds', 0):.0f}", "—"),
     ]
@@ -198,7 +213,9 @@ def render(r: dict) -> str:
         "point and at the believed nearest surface point, and grows with the depth inside beyond 1 cm; since "
         "2026-12-20 it is calibrated per distance band and never below the gap (`selfmodel.train.evidence`). A face "
         "in a slot (another face within about 7 mm in front of it, `selfmodel.query.evaluate.slot_surface`) is one no "
-        "camera looks into in any pose.\n",
+        "camera looks into in any pose. Since 2026-12-21 a sample counts as seen through by a camera when it lies "
+        "in front of the observed depth by 3x the depth noise the training measures (at least 6 mm), in 320-px "
+        "z-buffers; before, by a fixed 15 mm in 160-px ones (`selfmodel.train.samples.free_margin`).\n",
         "| Figure | " + " | ".join(names) + " | Target / reference |",
         "|---|" + "---|" * len(names) + "---|",
     ]
