@@ -112,18 +112,24 @@ def test_feasible_test_sees_the_starts_within_tolerance_first(wx200, oracle):
     assert res.status == "unreachable" and seen == [near, 16 - near] and res.feasible_starts == 0
 
 
+class _CountingOracle(DifferentiableOracle):
+    """The exact oracle, recording how many joint sets each SDF call asks about."""
+
+    def __init__(self, robot, asked: list):
+        super().__init__(robot)
+        self.asked = asked
+
+    def _sdf(self, p_world, q):
+        self.asked.append(int(q.shape[0]))
+        return super()._sdf(p_world, q)
+
+
 def test_touch_ee_ranks_its_pool_by_the_ee_distance_without_the_sdf(wx200, oracle):
     """The pool of a touch-EE search is ranked by the predicted EE distance alone (what ranks
     its answers), so the SDF is never asked at the pool's joint sets: at most at the starts;
     touch-any ranks its pool by the objective, which needs the SDF there."""
     asked = []
-
-    class Counting(DifferentiableOracle):
-        def _sdf(self, p_world, q):
-            asked.append(int(q.shape[0]))
-            return super()._sdf(p_world, q)
-
-    counted = Counting(wx200)
+    counted = _CountingOracle(wx200, asked)
     t = make_tasks(wx200, 1, seed=3, kind="ee")[0]
     opt = TouchOptions(starts=8, pool=64, iterations=20)
     res = touch_ee(counted, t.center_m, t.radius_m, ee=counted.ee_position, options=opt)
@@ -172,13 +178,7 @@ def test_each_task_fills_only_the_settings_left_unset(wx200):
     from selfmodel.tasks.touch import TASK_DEFAULTS
 
     pools = []
-
-    class Counting(DifferentiableOracle):
-        def _sdf(self, p_world, q):
-            pools.append(int(q.shape[0]))
-            return super()._sdf(p_world, q)
-
-    counted = Counting(wx200)
+    counted = _CountingOracle(wx200, pools)
     t = make_tasks(wx200, 1, seed=3, kind="any")[0]
     res = touch_any(counted, t.center_m, t.radius_m, TouchOptions(iterations=2))
     assert (pools[0], res.starts) == (TASK_DEFAULTS["any"]["pool"], TASK_DEFAULTS["any"]["starts"])
