@@ -92,7 +92,8 @@ def test_camera_corrections_undo_a_known_calibration_error():
 def test_a_margin_tied_to_the_noise_sees_through_more_free_space_and_none_of_the_body(box_arm_dataset):
     """The free-space margin of a clean cloud (its noise estimate small: the smallest margin)
     labels more of the samples 1-3 cm outside the true body as seen through than the fixed 15 mm
-    did, and no more samples inside the body as outside (checked against the exact oracle)."""
+    did, and at most two more samples inside the body as outside (checked against the exact
+    oracle)."""
     from selfmodel.train.samples import FALLBACK_FREE_MARGIN_M, free_margin
 
     ds = Dataset(box_arm_dataset)
