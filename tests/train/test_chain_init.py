@@ -270,3 +270,49 @@ def test_fingers_reported_unobserved_are_found_in_finer_frames():
     unseen = parts[:4] + [np.zeros((0, 3))]  # finger b: no camera sees it
     control = find(_tree_clouds(q, parents, prismatic, axes, points, unseen, rng))
     assert control.joints == (1,)
+
+
+def test_a_short_slide_is_not_taken_for_a_turn_about_a_far_line():
+    """A finger's short slide (4 cm) is imitated by a turn through 0.04 rad about a line a metre
+    away: at the voxels' resolution the two undo the motion equally well, and a turn with its
+    extra freedom (a line, not a direction) can score a little higher on noise. The tie goes
+    to the slide, the joint the data show. A genuine turn (a link swinging about its own end,
+    through two radians) keeps its type even when a slide scores nearly as well (the control)."""
+    from types import SimpleNamespace
+
+    from selfmodel.train.chain_init import _Estimator, _LineSearch, _Voxels
+
+    rng = np.random.default_rng(11)
+    cfg = ChainInitConfig()
+    vox = _Voxels(cfg.voxel_m)
+    est = SimpleNamespace(cfg=cfg, vox=vox)
+    # the slide: a small box moved along +y by q metres, q in [0, 0.04]
+    q = rng.uniform(0.0, 0.04, 300)
+    finger = np.concatenate([_box_points(rng, (0.2, 0.05, 0.37), (0.012, 0.01, 0.025), 40) for _ in q])
+    qp = np.repeat(q, 40)
+    slide_axis = np.array([0.0, 1.0, 0.0])
+    P = finger + qp[:, None] * slide_axis
+    # the turn that imitates it: about +z through a line 1 m from the finger along -x, so that
+    # turning by q moves the finger by about q metres along +y
+    turn_axis, turn_point = np.array([0.0, 0.0, 1.0]), np.array([-0.8, 0.05, 0.0])
+    slide_gain = _LineSearch(vox, P, qp, cfg, True, gain_only=True).score(slide_axis, P.mean(0))
+    turn_gain = _LineSearch(vox, P, qp, cfg, False, gain_only=True).score(turn_axis, turn_point)
+    assert turn_gain > 0.9 * slide_gain  # the premise: the far turn undoes the slide about as well
+    slide = (1.0, True, slide_axis, P.mean(0))
+    turn = (1.05, False, turn_axis, turn_point)  # ... and scores a little higher
+    assert _Estimator._simpler(est, turn, slide, P, qp)[1]
+    assert not _Estimator._simpler(est, (1.2, False, turn_axis, turn_point), slide, P, qp)[1]  # a clear win stays a turn
+    # the control: a 10 cm link swinging about its own end through two radians
+    q2 = rng.uniform(-1.0, 1.0, 300)
+    link = np.concatenate([_box_points(rng, (0.05, 0.0, 0.3), (0.05, 0.01, 0.01), 40) for _ in q2])
+    q2p = np.repeat(q2, 40)
+    axis, point = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.3])
+    P2 = _undo_turn(link, axis, point, -q2p)
+    chosen = _Estimator._simpler(est, (1.0, False, axis, point), (0.95, True, np.array([0.0, 1.0, 0.0]), P2.mean(0)), P2, q2p)
+    assert not chosen[1]
+
+
+def _undo_turn(P, axis, point, q):
+    """Points P (M, 3) turned by q (M,) radians about the line (axis, point)."""
+    R = rotation_about(axis, q)
+    return np.einsum("mij,mj->mi", R, P - point) + point

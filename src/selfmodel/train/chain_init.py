@@ -128,6 +128,10 @@ class ChainInitConfig:
     tie_margin: float = 0.1
     """A joint goes to an ancestor of its best frame when that frame's gain is within this fraction
     of the best (the tree nearest the base that explains the data)."""
+    slide_margin: float = 0.1
+    """A joint is a slide when its best slide gains within this fraction of its best turn and that
+    turn, over the joint's range, moves its points as a translation would to within a voxel (a
+    short slide is imitated by a small turn about a far line)."""
     reparent_margin: float = 0.25
     """A joint moves to another parent frame when its part's points get this fraction more
     concentrated there."""
@@ -271,6 +275,10 @@ class _LineSearch:
         if self._before is None:
             return self.vox.concentration(self.undo(a, p))
         return float(np.maximum(self.vox.point_counts(self.undo(a, p)) - self._before, 0).sum(dtype=np.float64))
+
+    def gainers(self, a: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """(M,) the points that the undo makes more crowded (``gain_only`` searches)."""
+        return self.vox.point_counts(self.undo(a, p)) > self._before
 
     def position(self, a, p, stages):
         if self.prismatic:  # a slide has no line to place
@@ -488,8 +496,8 @@ class _Estimator:
         P = self.frame_points(f, idx)
         q = self.Qs[self.pid[idx], j]
         C, seen = self.centroids(f)
-        best = (-np.inf, False, np.eye(3)[2], P.mean(0))
         centre = P.mean(0)
+        by_type = {pri: (-np.inf, pri, np.eye(3)[2], centre) for pri in (False, True)}
         perm = np.random.default_rng(np.random.SeedSequence([j, f + 1, len(idx), 31])).permutation(len(q))
         chance = 0.0
         for pri in (False, True):  # a turn, then a slide
@@ -509,11 +517,39 @@ class _Estimator:
                     gain = sc / scale
                 else:
                     gain = (sc - null.score(c, p)) / scale
-                if gain > best[0]:
-                    best = (gain, pri, c, p)
+                if gain > by_type[pri][0]:
+                    by_type[pri] = (gain, pri, c, p)
+        best = self._simpler(by_type[False], by_type[True], P, q)
         if searched_null:
             best = (best[0] - chance / scale, *best[1:])
         return best
+
+    def _simpler(self, turn: tuple, slide: tuple, P: np.ndarray, q: np.ndarray) -> tuple:
+        """The better of a joint's best turn and best slide (screens of :meth:`screen`), or the
+        slide when the two tie (within :attr:`ChainInitConfig.slide_margin`) and the turn, over
+        the joint's range in the data, moves the points as a translation would to within a voxel.
+        A short slide (a finger's few centimetres) is imitated by a turn through a few
+        hundredths of a radian about a line far away, which gains as much at the voxels'
+        resolution; it is the slide (one direction, not a line) that the data show."""
+        if slide[0] >= turn[0]:
+            return slide
+        if slide[0] < (1.0 - self.cfg.slide_margin) * turn[0]:
+            return turn
+        a, p = turn[2], turn[3]
+        span = float(q.max() - q.min())
+        P = P[_LineSearch(self.vox, P, q, self.cfg, False, gain_only=True).gainers(a, p)]  # the part it moves
+        if not len(P):
+            return turn
+        centre = P.mean(0)
+        r = centre - p
+        lever = float(np.linalg.norm(r - a * float(r @ a)))  # the points' distance from the axis line
+        spread = float(np.sqrt(np.mean(np.sum(np.square(P - centre), 1))))
+        # how far the turn departs from a translation: the points' spread turned through the
+        # span, and the arc's sagitta about the line
+        departure = max(spread * span, lever * (1.0 - np.cos(0.5 * span)))
+        _log.debug("turn gain %.4f, slide %.4f: span %.3f, lever %.3f m, spread %.3f m, departure %.4f m",
+                   turn[0], slide[0], span, lever, spread, departure)
+        return slide if departure < self.vox.h else turn
 
     # ----- one joint in full ---------------------------------------------------------------
     def accept(self, j: int, f: int, prismatic: bool, hint: tuple[np.ndarray, np.ndarray] | None = None) -> int:
