@@ -19,18 +19,23 @@ def one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _query_rate(model, n: int = 200_000, repeats: int = 3) -> float:
+def _query_rate(model, n: int = 200_000, repeats: int = 5) -> float:
+    """SDF queries per second at one pose, ``n`` uniform points: the median of ``repeats`` timed
+    calls (a single timing on a shared VM varies by up to 1.5x; the Queries stage times every
+    model in the same rounds, beside the oracle)."""
     import torch
 
     lo, hi = model.bounds_m
     p = torch.as_tensor(np.random.default_rng(0).uniform(lo, hi, (1, n, 3)), dtype=torch.float32)
     q = torch.zeros(1, model.dof)
+    times = []
     with torch.no_grad():
         model.sdf(p, q)
-        t = time.perf_counter()
         for _ in range(repeats):
+            t = time.perf_counter()
             model.sdf(p, q)
-    return n * repeats / (time.perf_counter() - t)
+            times.append(time.perf_counter() - t)
+    return n / float(np.median(times))
 
 
 def _train_one(data: str, out: str, preset: str, minutes: float, snapshot_s: float) -> None:

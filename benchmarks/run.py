@@ -23,7 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-STAGES = ["collect", "learn", "learn_kuka", "noise", "plan", "plan_bound", "damage", "morphologies", "demo_busy"]
+STAGES = ["collect", "learn", "learn_kuka", "noise", "plan", "plan_bound", "damage", "morphologies", "queries", "demo_busy"]
 
 
 def machine() -> dict:

@@ -265,6 +265,12 @@ class PartShapes(nn.Module):
         # the robot would send most queries through its network and invite ghost surfaces
         self.register_buffer("max_radius", torch.full((parts, 1), math.inf))
         self._register_load_state_dict_pre_hook(self._fill_max_radius)
+        # the residuals tabulated by bake() (not saved with the weights): grids (K, 1, n, n, n),
+        # their cubes' centres (K, 3) and half sides (K, 1)
+        self.register_buffer("baked_grid", None, persistent=False)
+        self.register_buffer("baked_centre", None, persistent=False)
+        self.register_buffer("baked_half", None, persistent=False)
+        self.register_buffer("baked_error", None, persistent=False)
 
     def _fill_max_radius(self, state_dict, prefix, *args, **kwargs) -> None:
         """Weights saved before the cap existed load uncapped."""
@@ -282,8 +288,77 @@ class PartShapes(nn.Module):
         a = x.unsqueeze(-2) * (math.pi * 2.0 ** torch.arange(L, dtype=x.dtype, device=x.device)).unsqueeze(-1)
         return torch.cat([x, torch.sin(a).flatten(-2), torch.cos(a).flatten(-2)], -1)
 
+    @property
+    def baked(self) -> bool:
+        """True when the residuals are read from the grids of :meth:`bake`."""
+        return self.baked_grid is not None
+
+    @torch.no_grad()
+    def bake(self, resolution: int, chunk: int = 65536, check_points: int = 20000) -> None:
+        """Tabulate every part's residual network on a grid of ``resolution``^3 nodes over the
+        cube that holds its ball and the reach around it (the only place it acts); from now on
+        the residuals are read from the grids by trilinear interpolation (differentiable in the
+        points, as the network is) instead of being computed. Queries get faster; the values
+        move from the network's by the interpolation error (measured in the Queries benchmark).
+        :attr:`baked_error` (K,) is each part's largest departure from its network at
+        ``check_points`` random points where the residual acts. Weights change nothing here
+        after a bake: :meth:`unbake` goes back to the networks."""
+        if self.cfg.residual_reach <= 0:
+            raise ValueError("bake needs residual_reach > 0 (with 0 a part's network acts everywhere)")
+        if resolution < 2:
+            raise ValueError(f"bake needs at least 2 nodes a side; got {resolution}")
+        self.unbake()
+        dev = self.bound_center.device
+        centre = self.bound_center[:, 0].detach().float()
+        half = (self.radius().detach().float() + 2.0 * self.cfg.residual_reach).clamp_max(1e3)
+        g = torch.linspace(-1.0, 1.0, resolution, device=dev)
+        # nodes in grid_sample's order: depth (z), height (y), width (x)
+        unit = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).flip(-1).reshape(-1, 3)
+        # only the nodes a lookup can read: within the ball of the reach (where the residual
+        # acts) and one cell diagonal beyond it; the cube's corners stay 0 (never read)
+        inside = unit.norm(dim=-1) <= 1.0 + 2.0 * math.sqrt(3.0) / (resolution - 1)
+        grids = []
+        with torch.autocast(dev.type, enabled=False):
+            for k in range(self.parts):
+                X = centre[k] + half[k] * unit[inside]
+                v = torch.zeros(len(unit), device=dev)
+                v[inside] = torch.cat([self._mlp(k, X[a : a + chunk]) for a in range(0, len(X), chunk)])
+                grids.append(v.reshape(1, resolution, resolution, resolution))
+        grid = torch.stack(grids)
+        # how far the lookups depart from the networks: the largest difference at random points
+        # where the residual acts (network units; what a baked model adds to its error bound)
+        gen = torch.Generator(device=dev).manual_seed(0)
+        with torch.autocast(dev.type, enabled=False):
+            checks = []
+            for k in range(self.parts):
+                u = torch.randn(check_points, 3, generator=gen, device=dev)
+                u = u / u.norm(dim=-1, keepdim=True) * torch.rand(check_points, 1, generator=gen, device=dev) ** (1 / 3)
+                X = centre[k] + half[k] * u
+                checks.append((X, self._mlp(k, X)))
+            self.baked_grid, self.baked_centre, self.baked_half = grid, centre, half
+            errors = [(self._lookup(k, X) - exact).abs().max() for k, (X, exact) in enumerate(checks)]
+        self.baked_error = torch.stack(errors)
+
+    def unbake(self) -> None:
+        """Read the residuals from the networks again."""
+        self.baked_grid = self.baked_centre = self.baked_half = self.baked_error = None
+
+    def _lookup(self, k: int | None, x: torch.Tensor) -> torch.Tensor:
+        """Residuals from the baked grids: part ``k`` at points (M, 3) -> (M,), or every part
+        (``k`` None) at its points (K, M, 3) -> (K, M)."""
+        if k is None:
+            u = (x.float() - self.baked_centre[:, None]) / self.baked_half[:, None]
+            out = torch.nn.functional.grid_sample(self.baked_grid, u[:, None, None], align_corners=True, padding_mode="border")
+            return out.reshape(x.shape[0], x.shape[1])
+        u = (x.float() - self.baked_centre[k]) / self.baked_half[k]
+        out = torch.nn.functional.grid_sample(self.baked_grid[k : k + 1], u.reshape(1, 1, 1, -1, 3), align_corners=True,
+                                              padding_mode="border")
+        return out.reshape(-1)
+
     def _mlp(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Residual of part ``k`` at its points (M, 3) -> (M,)."""
+        if self.baked_grid is not None:
+            return self._lookup(k, x)
         h = self.features(x)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
@@ -311,6 +386,8 @@ class PartShapes(nn.Module):
 
     def _dense_mlp(self, x_part: torch.Tensor) -> torch.Tensor:
         """Every part's residual at its points (K, M, 3) -> (K, M), batched over the parts."""
+        if self.baked_grid is not None:
+            return self._lookup(None, x_part)
         h = self.features(x_part)
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):

@@ -112,7 +112,10 @@ class LearnedSelfModel(SelfModel):
         q_net = self.normalizer.joints_to_net(q).float()
         d_net, g = gap(self.net, self.evidence, x_net, q_net)
         d = self.normalizer.distance_to_world(d_net.to(p_world.dtype)) + outside
-        b = self.normalizer.distance_to_world(self.evidence.bound(g, d_net)).to(p_world.dtype)
+        b_net = self.evidence.bound(g, d_net)
+        if self.baked:  # calibrated on the networks: add the most the grids depart from them
+            b_net = b_net + self.net.shapes.baked_error.max().to(b_net.dtype)
+        b = self.normalizer.distance_to_world(b_net).to(p_world.dtype)
         return d, b
 
     def structure(self) -> KinematicStructure:
@@ -145,6 +148,39 @@ class LearnedSelfModel(SelfModel):
         if ref is None:
             return d.cpu().numpy()
         return d.to(device=ref.device, dtype=ref.dtype if ref.is_floating_point() else torch.float64)
+
+    BAKE_RESOLUTION = 128
+    """Grid nodes a side of :meth:`bake` (on the wx200: 2.8 mm spacing, values within 0.07 mm
+    of the networks' on average near the body)."""
+
+    def bake(self, resolution: int = BAKE_RESOLUTION) -> "LearnedSelfModel":
+        """Tabulate every part's shape network on a grid in its own frame (``resolution``^3
+        nodes over the part's ball and reach) and answer queries from the grids from now on:
+        about twice the queries per second, differentiable as before, the values moved from
+        the networks' by the interpolation error (the Queries benchmark measures both); the
+        error bound (``return_bound``) grows by the largest departure found at random points
+        near the parts. Takes a few seconds; returns the model. :meth:`unbake` goes back to the
+        networks."""
+        if self.preset != "fast":
+            raise SelfModelError(f"a {self.preset}-preset model has no part networks to bake (the paper's network is one black box)")
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 8 <= int(resolution) <= 512:
+            raise SelfModelError(f"the bake resolution must be an integer in 8..512 (nodes a side); got {resolution!r}")
+        try:
+            self.net.shapes.bake(int(resolution))
+        except ValueError as e:
+            raise SelfModelError(str(e)) from None
+        return self
+
+    def unbake(self) -> "LearnedSelfModel":
+        """Answer queries from the part networks again (after :meth:`bake`)."""
+        if self.preset == "fast":
+            self.net.shapes.unbake()
+        return self
+
+    @property
+    def baked(self) -> bool:
+        """True after :meth:`bake` (queries read the part grids)."""
+        return self.preset == "fast" and self.net.shapes.baked
 
     def _move_to(self, device: torch.device) -> None:
         if self.evidence is not None:

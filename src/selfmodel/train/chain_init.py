@@ -21,7 +21,9 @@ occupied in at least ``static_fraction`` of the poses in that frame) are set asi
    direction with both signs), beyond what the same undo with the joint's values shuffled
    gains by chance. (Only the points that gain count: undoing one joint also spreads the
    points of other parts, and a part that moves little, such as a finger, would lose as much
-   as it wins.) The best pair is accepted (lazily: its score is re-measured on the current
+   as it wins. A slide and a turn that tie within ``slide_margin`` are a slide when the turn,
+   over the joint's range, moves the points as a translation would to within a voxel: a short
+   slide is imitated by a small turn about a far line.) The best pair is accepted (lazily: its score is re-measured on the current
    points first; when an ancestor frame scores within ``tie_margin`` of it, the ancestor: the
    simpler tree), the joint estimated in full (below), its frame added, and its part's points
    explained: those static in the new frame, except voxels whose occupancy depends on a joint
