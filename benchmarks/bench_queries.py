@@ -31,6 +31,10 @@ POSES = 64
 """Poses of the many-poses workload."""
 TARGET = 10e6
 """Queries per second on one core for every built-in robot (issue 13)."""
+MESH_RESOLUTION = 256
+"""Marching-cubes samples along the longest side of the bounds, as the other stages mesh."""
+MESH_TARGET_S = 0.3
+"""Seconds a belief mesh at 256^3 (issue 13)."""
 
 
 def _spin(stop) -> None:
@@ -100,6 +104,23 @@ def _baked_deviation(net, baked, run: Path, quick: bool) -> dict:
             "dev_points": int(d.size)}
 
 
+def _mesh_times(models: dict, rounds: int, resolution: int) -> dict:
+    """Per model: the median seconds (and range) of the belief mesh at the home pose, the
+    models in turn in each round."""
+    from selfmodel.query.meshing import model_mesh
+
+    times: dict = {name: [] for name in models}
+    for name, m in models.items():  # warm up
+        model_mesh(m, np.zeros(m.dof), resolution=resolution)
+    for _ in range(rounds):
+        for name, m in models.items():
+            t = time.perf_counter()
+            model_mesh(m, np.zeros(m.dof), resolution=resolution)
+            times[name].append(time.perf_counter() - t)
+    return {name: {"median_s": float(np.median(v)), "min_s": float(np.min(v)), "max_s": float(np.max(v))}
+            for name, v in times.items()}
+
+
 def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
     from selfmodel.query.learned import LearnedSelfModel
     from selfmodel.query.oracle import OracleSelfModel
@@ -130,6 +151,8 @@ def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
     try:
         models["oracle"] = OracleSelfModel(robot)
         idle = _rates(models, rounds, quick)
+        meshes = _mesh_times({k: models[k] for k in ("fast", "baked", "oracle")}, 3 if quick else 5,
+                             64 if quick else MESH_RESOLUTION)
         ctx = mp.get_context("spawn")
         stop = ctx.Event()
         spinner = ctx.Process(target=_spin, args=(stop,), daemon=True)
@@ -142,7 +165,7 @@ def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
             spinner.join(10)
     finally:
         robot.close()
-    return {"idle": idle, "busy": busy, "missing": missing, "bake": bake,
+    return {"idle": idle, "busy": busy, "missing": missing, "bake": bake, "mesh": meshes,
             "runs": {p: str(d.name) for p, d in runs.items() if p in models}}
 
 
@@ -151,7 +174,8 @@ def run(quick: bool, work: Path) -> dict:
 
     one_thread()
     rounds = 5 if quick else 15
-    return {"rounds": rounds, "robots": {name: _robot(name, Path(work), rounds, quick) for name in ROBOTS}}
+    return {"rounds": rounds, "mesh_resolution": 64 if quick else MESH_RESOLUTION,
+            "robots": {name: _robot(name, Path(work), rounds, quick) for name in ROBOTS}}
 
 
 def render(r: dict) -> str:
@@ -184,15 +208,18 @@ def render(r: dict) -> str:
                 f"{k['median'] / 1e6:.2f} | {o['median'] / 1e6:.2f} | {f['median'] / o['median']:.1f} | "
                 f"{k['median'] / o['median']:.1f} | {busy['fast'][w]['median'] / 1e6:.2f} | "
                 f"{busy['baked'][w]['median'] / 1e6:.2f} | {paper_s} | >= {TARGET / 1e6:g} M |")
-        b = rr["bake"]
+        b, me = rr["bake"], rr["mesh"]
         bakes.append(f"| {name} | {b['resolution']}^3 | {b['seconds']:.1f} s | {b['grid_bytes'] / 1e6:.0f} MB | "
-                     f"{b['dev_mean_m'] * 1e3:.3f} / {b['dev_p99_m'] * 1e3:.3f} / {b['dev_max_m'] * 1e3:.2f} mm |")
+                     f"{b['dev_mean_m'] * 1e3:.3f} / {b['dev_p99_m'] * 1e3:.3f} / {b['dev_max_m'] * 1e3:.2f} mm | "
+                     f"{me['fast']['median_s']:.2f} s | {me['baked']['median_s']:.2f} s | {me['oracle']['median_s']:.2f} s | "
+                     f"<= {MESH_TARGET_S:g} s |")
     if bakes:
         lines += ["", "Baked: every part's network tabulated on a grid in its own frame (`LearnedSelfModel.bake()`), "
                   "queries read by trilinear interpolation. Its departure from the networks is measured at held-out "
                   "poses' cloud points moved by N(0, 1 cm):\n",
-                  "| Robot | Grid | Bake time | Grids | abs(baked - network) near the body: mean / p99 / max |",
-                  "|---|---|---|---|---|", *bakes]
+                  f"| Robot | Grid | Bake time | Grids | abs(baked - network) near the body: mean / p99 / max | "
+                  f"Mesh at {r.get('mesh_resolution', MESH_RESOLUTION)}^3 (home pose), fast | Mesh, baked | Mesh, oracle | Target |",
+                  "|---|---|---|---|---|---|---|---|---|", *bakes]
     if missing:
         lines.append(f"\nNot timed (no finished run in the work folder): {'; '.join(missing)}.")
     return "\n".join(lines) + "\n"
