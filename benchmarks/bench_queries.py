@@ -8,6 +8,8 @@ ratio to the oracle, timed in the same rounds, holds on a noisy machine where th
 rates do not. Two workloads: one pose with 200k uniform points in the scene bounds (meshing,
 the viewer), and 64 poses with 4,096 points each (planning checks many poses at once).
 
+Last, wx200 touch-any and avoid tasks through the networks and through the baked grids.
+
 The models are the runs the other stages trained (``learn`` for wx200, ``morphologies`` for
 the other robots); a robot without a finished run in the work folder is reported missing.
 """
@@ -169,13 +171,39 @@ def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
             "runs": {p: str(d.name) for p, d in runs.items() if p in models}}
 
 
+TASKS = 40
+"""Seeded wx200 tasks of each kind run through the network and through the baked grids."""
+
+
+def _tasks(work: Path, quick: bool) -> dict:
+    """touch-any and avoid (RRTConnect, the min rule, 2 cm margin) on the same seeded wx200
+    tasks through the fast run's networks and through its baked grids, one after the other."""
+    from selfmodel.tasks.experiment import load_subject, run_avoid, run_touch_any
+
+    run = Path(work) / ROBOTS["wx200"][0]
+    if not (run / "run.json").exists():
+        return {"missing": str(run.name)}
+    n = 8 if quick else TASKS
+    out: dict = {"n": n}
+    for name, bake in (("fast", False), ("baked", True)):
+        subject = load_subject(run, bake=bake)
+        t = run_touch_any(subject, n, 0, progress=False)["summary"]
+        a = run_avoid(subject, n, 0, planner="rrtconnect", rules=("min",), progress=False)["rules"]["min"]
+        out[name] = {"touch_any": {"error_mean_m": t["ours"]["mean"], "seconds_mean": t["seconds"]["mean"],
+                                   "seconds_median": t["seconds"]["median"], "within_5mm": t["within_5mm"]},
+                     "avoid": {"proposed": a["proposed"], "collision_free": a["collision_free"],
+                               "seconds_mean": a["seconds"]["mean"], "seconds_median": a["seconds"]["median"]}}
+    return out
+
+
 def run(quick: bool, work: Path) -> dict:
     from bench_learn import one_thread
 
     one_thread()
     rounds = 5 if quick else 15
     return {"rounds": rounds, "mesh_resolution": 64 if quick else MESH_RESOLUTION,
-            "robots": {name: _robot(name, Path(work), rounds, quick) for name in ROBOTS}}
+            "robots": {name: _robot(name, Path(work), rounds, quick) for name in ROBOTS},
+            "tasks": _tasks(Path(work), quick)}
 
 
 def render(r: dict) -> str:
@@ -220,6 +248,19 @@ def render(r: dict) -> str:
                   f"| Robot | Grid | Bake time | Grids | abs(baked - network) near the body: mean / p99 / max | "
                   f"Mesh at {r.get('mesh_resolution', MESH_RESOLUTION)}^3 (home pose), fast | Mesh, baked | Mesh, oracle | Target |",
                   "|---|---|---|---|---|---|---|---|---|", *bakes]
+    tk = r.get("tasks", {})
+    if "fast" in tk:
+        lines += ["", f"wx200 tasks through the networks and through the baked grids: the same {tk['n']} seeded tasks of "
+                  "each kind, one model after the other (touch-any: the joint-space descent; avoid: RRTConnect, the "
+                  "min rule, 2 cm margin; collision-free in the true geometry):\n",
+                  "| Model | touch-any error (mean) | within 5 mm | touch-any s a task (mean / median) | avoid proposed | "
+                  "avoid collision-free | avoid s a plan (mean / median) |",
+                  "|---|---|---|---|---|---|---|"]
+        for name in ("fast", "baked"):
+            t, a = tk[name]["touch_any"], tk[name]["avoid"]
+            lines.append(f"| {name} | {t['error_mean_m'] * 1e3:.2f} mm | {t['within_5mm']}/{tk['n']} | "
+                         f"{t['seconds_mean'] * 1e3:.0f} / {t['seconds_median'] * 1e3:.0f} ms | {a['proposed']}/{tk['n']} | "
+                         f"{a['collision_free']}/{a['proposed']} | {a['seconds_mean']:.3f} / {a['seconds_median']:.3f} s |")
     if missing:
         lines.append(f"\nNot timed (no finished run in the work folder): {'; '.join(missing)}.")
     return "\n".join(lines) + "\n"

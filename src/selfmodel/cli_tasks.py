@@ -52,6 +52,9 @@ class Task:
     """The joint-space descent (flags without a prefix)."""
     avoid: Annotated[AvoidOptions, tyro.conf.OmitArgPrefixes] = AvoidOptions()
     """The avoid task's collision check and planner (flags without a prefix)."""
+    bake: bool = False
+    """Answer from the run's part networks baked on grids (fast runs; about twice as fast, within
+    about 0.1 mm of the networks; the grids are kept in the run folder for the next command)."""
     threads: int = 1
     """torch CPU threads."""
     device: str = "cpu"
@@ -66,8 +69,11 @@ class Task:
         if self.threads < 1:
             raise SelfModelError(f"--threads must be at least 1; got {self.threads}")
         out = self.out or (Path(f"tasks-oracle-{self.robot}") if self.oracle else RunFolder(self.run).tasks)
+        if self.bake and self.oracle:
+            raise SelfModelError("--bake bakes a run's part networks: the oracle (--oracle) has none")
         set_threads(self.threads)
-        subject = oracle_subject(self.robot, self.device) if self.oracle else load_subject(self.run, self.device, data=self.data)
+        subject = (oracle_subject(self.robot, self.device) if self.oracle
+                   else load_subject(self.run, self.device, data=self.data, bake=self.bake))
         res, files = run_task(subject, self.kind, out, self.n, self.seed, replace(self.touch, seed=self.seed), self.avoid,
                               overwrite=self.overwrite, progress=not self.quiet)
         print(markdown(res))

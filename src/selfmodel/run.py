@@ -10,6 +10,8 @@
                                (and the learned camera corrections, under calib.)
       evidence.safetensors     fast: where each part was seen, and the calibrated error bound
                                (``sdf(..., return_bound=True)``; :mod:`selfmodel.train.evidence`)
+      baked.safetensors        fast: the part networks tabulated on grids (``LearnedSelfModel.bake``),
+                               a cache keyed by the part weights (remade when they change)
       metrics.jsonl            one JSON object per logged step / validation
       snapshots/               weights-<seconds>s.safetensors, for learning curves
       eval.json, eval.md       ``selfmodel eval``
@@ -71,6 +73,7 @@ class RunFolder:
     WEIGHTS: ClassVar[str] = "weights.safetensors"
     CHECKPOINT: ClassVar[str] = "checkpoint.safetensors"
     EVIDENCE: ClassVar[str] = "evidence.safetensors"
+    BAKED: ClassVar[str] = "baked.safetensors"
     METRICS: ClassVar[str] = "metrics.jsonl"
     SNAPSHOTS: ClassVar[str] = "snapshots"
     EVAL_JSON: ClassVar[str] = "eval.json"
@@ -114,6 +117,10 @@ class RunFolder:
     @property
     def evidence(self) -> Path:
         return self.path / self.EVIDENCE
+
+    @property
+    def baked(self) -> Path:
+        return self.path / self.BAKED
 
     @property
     def metrics(self) -> Path:
@@ -241,7 +248,7 @@ class RunFolder:
         """(files, folders) of the run and of everything derived from its weights (EE heads,
         evaluations, task results, figures, the report): what ``train --overwrite`` removes.
         Files a user put into the folder are not among them."""
-        files = (self.record, self.weights, self.checkpoint, self.evidence, self.metrics, self.eval_json, self.eval_md,
+        files = (self.record, self.weights, self.checkpoint, self.evidence, self.baked, self.metrics, self.eval_json, self.eval_md,
                  self.ee_head, self.ee_report, self.ee_scratch, self.report, self.skipped)
         return files, (self.snapshots, self.tasks, self.figures, self.renders, self.interpolation)
 

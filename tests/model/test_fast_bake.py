@@ -35,7 +35,7 @@ def test_baked_values_follow_the_networks_and_converge(box_arm_run, box_arm_data
         residual = shapes._mlp(1, x).abs().max()  # what the networks add to the balls: far from nothing
         errs = {}
         for n in (24, 96):
-            m.bake(n)
+            m.bake(n, cache=False)
             assert m.baked
             errs[n] = float((m.sdf(P, Q) - ref).abs().mean())
         m.unbake()
@@ -61,7 +61,7 @@ def test_baked_gradients_batches_and_weights(box_arm_run, box_arm_dataset):
         return torch.autograd.grad(model.sdf(P, Q).sum(), [P, Q])
 
     gp_net, gq_net = grads(m)
-    m.bake(96)
+    m.bake(96, cache=False)
     gp, gq = grads(m)
     cos = torch.nn.functional.cosine_similarity(gp.reshape(-1, 3), gp_net.reshape(-1, 3), dim=-1)
     assert torch.isfinite(gp).all() and torch.isfinite(gq).all()
@@ -85,7 +85,7 @@ def test_a_baked_bound_holds_the_departure_from_the_networks(box_arm_run, box_ar
     assert m.has_bound
     p, q = _near_body_points(box_arm_dataset, np.random.default_rng(2), 2, 800)
     d_net, b_net = m.sdf(p, q, return_bound=True)
-    m.bake(32)  # coarse: a departure well above rounding
+    m.bake(32, cache=False)  # coarse: a departure well above rounding
     d, b = m.sdf(p, q, return_bound=True)
     worst = m.normalizer.distance_to_world(float(m.net.shapes.baked_error.max()))
     assert worst > 1e-5
@@ -99,7 +99,7 @@ def test_bake_refuses_what_it_cannot_do(box_arm_run, box_arm_dataset, tmp_path):
     m = LearnedSelfModel.load(box_arm_run)
     for bad in (4, 1000, 2.5, True, "128"):
         with pytest.raises(SelfModelError, match="resolution"):
-            m.bake(bad)
+            m.bake(bad, cache=False)
     assert not m.baked
     from selfmodel.train import preset_config, train
 
@@ -107,4 +107,36 @@ def test_bake_refuses_what_it_cannot_do(box_arm_run, box_arm_dataset, tmp_path):
                         checkpoint_every_s=1e9, threads=1)
     paper = LearnedSelfModel.load(train(box_arm_dataset, tmp_path / "paper", cfg, progress=False))
     with pytest.raises(SelfModelError, match="no part networks"):
-        paper.bake()
+        paper.bake(cache=False)
+
+
+def test_a_bake_is_kept_in_the_run_folder_until_the_parts_change(box_arm_run, tmp_path):
+    """The first bake writes the grids to the run folder; a later load reads them (the same
+    grids, no networks evaluated); parts that changed (a fine-tuned bias), another resolution
+    or a damaged file make the grids again."""
+    import shutil
+
+    from selfmodel.run import RunFolder
+
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run)
+    cache = RunFolder(run).baked
+    first = LearnedSelfModel.load(run).bake(24)
+    assert cache.exists()
+    grid = first.net.shapes.baked_grid.clone()
+    again = LearnedSelfModel.load(run)
+    calls = []
+    again.net.shapes.bake = lambda *a, **k: calls.append(a)  # a cache hit evaluates no network
+    again.bake(24)
+    assert not calls and torch.equal(again.net.shapes.baked_grid, grid)
+    changed = LearnedSelfModel.load(run)
+    with torch.no_grad():
+        changed.net.shapes.biases[-1][1].add_(0.01)
+    changed.bake(24)
+    assert not torch.equal(changed.net.shapes.baked_grid, grid)
+    other = LearnedSelfModel.load(run).bake(16)
+    assert other.net.shapes.baked_grid.shape[-1] == 16
+    cache.write_bytes(b"not a safetensors file")
+    rebuilt = LearnedSelfModel.load(run).bake(24)
+    assert torch.allclose(rebuilt.net.shapes.baked_grid, grid)
+    assert cache in RunFolder(run).owned()[0]  # train --overwrite removes it with the weights

@@ -57,6 +57,22 @@ def test_cli_task_touch_any_on_oracle(tmp_path, capsys):
     assert err[-1].startswith("selfmodel: error: ") and "Traceback" not in "".join(err)
 
 
+def test_cli_task_on_a_baked_run(box_arm_run, tmp_path, capsys):
+    """--bake answers from the part grids, keeps them in the run folder, and says so in the result."""
+    import shutil
+
+    from selfmodel.run import RunFolder
+
+    run = tmp_path / "run"
+    shutil.copytree(box_arm_run, run)
+    out = tmp_path / "res"
+    assert main(["task", "touch-any", "--run", str(run), "--bake", "--n", "2", "--out", str(out), "--starts", "16",
+                 "--quiet"]) == 0
+    res = json.loads((out / "touch-any-n2-s0.json").read_text())
+    assert "baked" in res["subject"] and len(res["rows"]) == 2
+    assert RunFolder(run).baked.exists()
+
+
 def test_cli_ee_head(box_arm_run, capsys):
     assert main(["ee-head", "--run", str(box_arm_run), "--steps", "50"]) == 0
     cap = capsys.readouterr()

@@ -339,6 +339,34 @@ class PartShapes(nn.Module):
             errors = [(self._lookup(k, X) - exact).abs().max() for k, (X, exact) in enumerate(checks)]
         self.baked_error = torch.stack(errors)
 
+    def shape_key(self) -> str:
+        """A hash of everything a bake reads (the part networks, balls and caps, the reach):
+        the key of a cached bake."""
+        import hashlib
+
+        h = hashlib.sha256(repr(self.cfg.residual_reach).encode())
+        for t in (*self.weights, *self.biases, self.bound_center, self.bound_log_radius, self.max_radius):
+            h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()
+
+    def baked_state(self) -> dict[str, torch.Tensor]:
+        """The grids of :meth:`bake` as tensors to save (:meth:`load_baked` reads them)."""
+        if self.baked_grid is None:
+            raise ValueError("nothing is baked")
+        return {"grid": self.baked_grid, "centre": self.baked_centre, "half": self.baked_half, "error": self.baked_error}
+
+    def load_baked(self, state: dict[str, torch.Tensor]) -> None:
+        """Bake from saved grids (:meth:`baked_state`); ValueError when they do not fit the parts."""
+        K = self.parts
+        g, c, h, e = (state.get(k) for k in ("grid", "centre", "half", "error"))
+        if (g is None or c is None or h is None or e is None or g.ndim != 5 or g.shape[:2] != (K, 1)
+                or len(set(g.shape[2:])) != 1 or tuple(c.shape) != (K, 3) or tuple(h.shape) != (K, 1)
+                or tuple(e.shape) != (K,)):
+            raise ValueError("the saved grids do not fit this model's parts")
+        dev = self.bound_center.device
+        self.baked_grid, self.baked_centre, self.baked_half, self.baked_error = (
+            t.to(device=dev, dtype=torch.float32) for t in (g, c, h, e))
+
     def unbake(self) -> None:
         """Read the residuals from the networks again."""
         self.baked_grid = self.baked_centre = self.baked_half = self.baked_error = None

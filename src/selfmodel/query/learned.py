@@ -13,7 +13,7 @@ from ..model.structure import KinematicStructure
 from ..normalizer import Normalizer
 from ..robots.robot import RobotSpec
 from ..run import RunFolder, RunRecord
-from ..train.checkpoint import load_tensors
+from ..train.checkpoint import load_tensors, load_tensors_with_metadata, save_tensors
 from ..train.evidence import Evidence, gap
 from .base import SelfModel
 
@@ -48,6 +48,8 @@ class LearnedSelfModel(SelfModel):
         self._lo, self._hi = lo, hi
         self.evidence: Evidence | None = None
         """Where the body was seen and the calibrated error bound (fast runs; None: no bound)."""
+        self.run_folder: RunFolder | None = None
+        """The run folder the model was loaded from (None: built in memory)."""
 
     # ----- loading ------------------------------------------------------------------------
     @classmethod
@@ -66,6 +68,7 @@ class LearnedSelfModel(SelfModel):
             if v.is_floating_point() and not torch.isfinite(v).all():
                 raise SelfModelError(f"weights in {run.path} are corrupted: {k} holds NaN or infinity")
         model = cls(net, rec.normalizer, rec.joint_names, rec.preset, rec)
+        model.run_folder = run
         if run.evidence.exists():
             try:
                 model.evidence = Evidence.from_state(load_tensors(run.evidence))
@@ -153,22 +156,39 @@ class LearnedSelfModel(SelfModel):
     """Grid nodes a side of :meth:`bake` (on the wx200: 2.8 mm spacing, values within 0.07 mm
     of the networks' on average near the body)."""
 
-    def bake(self, resolution: int = BAKE_RESOLUTION) -> "LearnedSelfModel":
+    def bake(self, resolution: int = BAKE_RESOLUTION, cache: bool = True) -> "LearnedSelfModel":
         """Tabulate every part's shape network on a grid in its own frame (``resolution``^3
         nodes over the part's ball and reach) and answer queries from the grids from now on:
-        about twice the queries per second, differentiable as before, the values moved from
-        the networks' by the interpolation error (the Queries benchmark measures both); the
-        error bound (``return_bound``) grows by the largest departure found at random points
-        near the parts. Takes a few seconds; returns the model. :meth:`unbake` goes back to the
-        networks."""
+        about twice the queries per second, differentiable as before, the values moved from the
+        networks' by the interpolation error (the Queries benchmark measures both); the error
+        bound (``return_bound``) grows by the largest departure found at random points near the
+        parts. Takes a few seconds; with ``cache``, a model loaded from a run folder keeps the
+        grids there (``baked.safetensors``, keyed by the part weights: remade when they change)
+        and later bakes read them. Returns the model; :meth:`unbake` goes back to the networks."""
         if self.preset != "fast":
             raise SelfModelError(f"a {self.preset}-preset model has no part networks to bake (the paper's network is one black box)")
         if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 8 <= int(resolution) <= 512:
             raise SelfModelError(f"the bake resolution must be an integer in 8..512 (nodes a side); got {resolution!r}")
+        shapes, n = self.net.shapes, int(resolution)
+        path = self.run_folder.baked if cache and self.run_folder is not None else None
+        key = shapes.shape_key() if path is not None else None
+        if path is not None and path.exists():
+            try:
+                state, meta = load_tensors_with_metadata(path)
+                if meta.get("shape_key") == key and meta.get("resolution") == str(n):
+                    shapes.load_baked(state)
+                    return self
+            except (OSError, ValueError, RuntimeError, SelfModelError):
+                pass  # a damaged or foreign cache is made again
         try:
-            self.net.shapes.bake(int(resolution))
+            shapes.bake(n)
         except ValueError as e:
             raise SelfModelError(str(e)) from None
+        if path is not None:
+            try:
+                save_tensors(path, shapes.baked_state(), {"shape_key": key, "resolution": str(n)})
+            except OSError:
+                pass  # a read-only run folder: the grids stay in memory
         return self
 
     def unbake(self) -> "LearnedSelfModel":

@@ -81,16 +81,19 @@ def oracle_subject(robot_name: str = "wx200", device: str = "cpu") -> Subject:
     return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model), robot=robot)
 
 
-def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None = None) -> Subject:
+def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None = None, bake: bool = False) -> Subject:
     """The learned self-model of the run folder ``run`` (computing on ``device``), its EE head
     and scratch baseline when trained, and its training EE points (from its dataset; ``data``:
-    that dataset moved elsewhere, which must open); the run's record is read once. The exact
-    oracle is :func:`oracle_subject`."""
+    that dataset moved elsewhere, which must open); the run's record is read once. ``bake``:
+    answer from the part networks baked on grids (:meth:`LearnedSelfModel.bake`, fast runs).
+    The exact oracle is :func:`oracle_subject`."""
     folder = RunFolder(run)
     if not folder.exists():
         raise SelfModelError(f"no run at {folder.path} (expected {folder.record}); or use the exact oracle (--oracle)")
     record = folder.read()
     model = LearnedSelfModel.load(folder.path, record=record).to(device)
+    if bake:
+        model.bake()
     ee = EEPredictor.from_run(folder.path, model, record=record) if folder.ee_head.exists() else None
     scratch = EEPredictor.from_run(folder.path, scratch=True, record=record) if folder.ee_scratch.exists() else None
     try:
@@ -100,7 +103,8 @@ def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None =
         if data is not None:
             raise
         train_ee = None
-    return Subject(model, f"{model.preset} ({folder.path})", ee, scratch, train_ee, robot=load_robot(record.robot))
+    return Subject(model, f"{model.preset}{', baked' if bake else ''} ({folder.path})", ee, scratch, train_ee,
+                   robot=load_robot(record.robot))
 
 
 def _stats(x) -> dict:
