@@ -145,7 +145,7 @@ def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
     if "fast" not in models:
         return {"missing": missing}
     t = time.perf_counter()
-    models["baked"] = LearnedSelfModel.load(runs["fast"]).bake()
+    models["baked"] = LearnedSelfModel.load(runs["fast"]).bake(cache=False)  # timed: not read from a cache
     bake = {"seconds": time.perf_counter() - t, "resolution": LearnedSelfModel.BAKE_RESOLUTION,
             "grid_bytes": int(models["baked"].net.shapes.baked_grid.numel() * 4),
             **_baked_deviation(models["fast"], models["baked"], runs["fast"], quick)}
@@ -178,21 +178,22 @@ TASKS = 40
 def _tasks(work: Path, quick: bool) -> dict:
     """touch-any and avoid (RRTConnect, the min rule, 2 cm margin) on the same seeded wx200
     tasks through the fast run's networks and through its baked grids, one after the other."""
-    from selfmodel.tasks.experiment import load_subject, run_avoid, run_touch_any
+    from selfmodel.tasks.experiment import load_subject, oracle_subject, run_avoid, run_touch_any
 
     run = Path(work) / ROBOTS["wx200"][0]
     if not (run / "run.json").exists():
         return {"missing": str(run.name)}
     n = 8 if quick else TASKS
     out: dict = {"n": n}
-    for name, bake in (("fast", False), ("baked", True)):
-        subject = load_subject(run, bake=bake)
+    for name in ("fast", "baked", "oracle"):
+        subject = oracle_subject("wx200") if name == "oracle" else load_subject(run, bake=name == "baked")
         t = run_touch_any(subject, n, 0, progress=False)["summary"]
         a = run_avoid(subject, n, 0, planner="rrtconnect", rules=("min",), progress=False)["rules"]["min"]
         out[name] = {"touch_any": {"error_mean_m": t["ours"]["mean"], "seconds_mean": t["seconds"]["mean"],
                                    "seconds_median": t["seconds"]["median"], "within_5mm": t["within_5mm"]},
                      "avoid": {"proposed": a["proposed"], "collision_free": a["collision_free"],
-                               "seconds_mean": a["seconds"]["mean"], "seconds_median": a["seconds"]["median"]}}
+                               "seconds_mean": a["seconds"]["mean"], "seconds_median": a["seconds"]["median"],
+                               "seconds_p95": float(np.quantile([row["seconds"] for row in a["rows"]], 0.95))}}
     return out
 
 
@@ -250,17 +251,20 @@ def render(r: dict) -> str:
                   "|---|---|---|---|---|---|---|---|---|", *bakes]
     tk = r.get("tasks", {})
     if "fast" in tk:
-        lines += ["", f"wx200 tasks through the networks and through the baked grids: the same {tk['n']} seeded tasks of "
+        lines += ["", f"wx200 tasks through the networks, the baked grids and the exact oracle: the same {tk['n']} seeded tasks of "
                   "each kind, one model after the other (touch-any: the joint-space descent; avoid: RRTConnect, the "
                   "min rule, 2 cm margin; collision-free in the true geometry):\n",
                   "| Model | touch-any error (mean) | within 5 mm | touch-any s a task (mean / median) | avoid proposed | "
-                  "avoid collision-free | avoid s a plan (mean / median) |",
+                  "avoid collision-free | avoid s a plan (mean / median / p95) |",
                   "|---|---|---|---|---|---|---|"]
-        for name in ("fast", "baked"):
+        for name in ("fast", "baked", "oracle"):
             t, a = tk[name]["touch_any"], tk[name]["avoid"]
             lines.append(f"| {name} | {t['error_mean_m'] * 1e3:.2f} mm | {t['within_5mm']}/{tk['n']} | "
                          f"{t['seconds_mean'] * 1e3:.0f} / {t['seconds_median'] * 1e3:.0f} ms | {a['proposed']}/{tk['n']} | "
-                         f"{a['collision_free']}/{a['proposed']} | {a['seconds_mean']:.3f} / {a['seconds_median']:.3f} s |")
+                         f"{a['collision_free']}/{a['proposed']} | {a['seconds_mean']:.3f} / {a['seconds_median']:.3f} / "
+                         f"{a['seconds_p95']:.3f} s |")
+        lines.append("\nTargets (issue 13): touch-any <= 30 ms a task at today's accuracy; avoid median <= 0.15 s, p95 <= 0.5 s, "
+                     "100% collision-free.")
     if missing:
         lines.append(f"\nNot timed (no finished run in the work folder): {'; '.join(missing)}.")
     return "\n".join(lines) + "\n"
