@@ -317,25 +317,21 @@ class PartShapes(nn.Module):
         # only the nodes a lookup can read: within the ball of the reach (where the residual
         # acts) and one cell diagonal beyond it; the cube's corners stay 0 (never read)
         inside = unit.norm(dim=-1) <= 1.0 + 2.0 * math.sqrt(3.0) / (resolution - 1)
-        grids = []
+        gen = torch.Generator(device=dev).manual_seed(0)
+        grids, checks = [], []
         with torch.autocast(dev.type, enabled=False):
             for k in range(self.parts):
                 X = centre[k] + half[k] * unit[inside]
                 v = torch.zeros(len(unit), device=dev)
                 v[inside] = torch.cat([self._mlp(k, X[a : a + chunk]) for a in range(0, len(X), chunk)])
                 grids.append(v.reshape(1, resolution, resolution, resolution))
-        grid = torch.stack(grids)
-        # how far the lookups depart from the networks: the largest difference at random points
-        # where the residual acts (network units; what a baked model adds to its error bound)
-        gen = torch.Generator(device=dev).manual_seed(0)
-        with torch.autocast(dev.type, enabled=False):
-            checks = []
-            for k in range(self.parts):
+                # random points where the residual acts, to measure how far the lookups depart
+                # from the network (network units; what a baked model adds to its error bound)
                 u = torch.randn(check_points, 3, generator=gen, device=dev)
                 u = u / u.norm(dim=-1, keepdim=True) * torch.rand(check_points, 1, generator=gen, device=dev) ** (1 / 3)
                 X = centre[k] + half[k] * u
                 checks.append((X, self._mlp(k, X)))
-            self.baked_grid, self.baked_centre, self.baked_half = grid, centre, half
+            self.baked_grid, self.baked_centre, self.baked_half = torch.stack(grids), centre, half
             errors = [(self._lookup(k, X) - exact).abs().max() for k, (X, exact) in enumerate(checks)]
         self.baked_error = torch.stack(errors)
 
