@@ -166,3 +166,38 @@ def test_training_skips_the_fits_on_a_clean_cloud_and_records_why(box_arm_datase
     always = replace(cfg, fast=replace(cfg.fast, samples=replace(cfg.fast.samples, denoise_min_noise_m=0.0)))
     rec = read_run(train(box_arm_dataset, tmp_path / "always", always, progress=False))
     assert rec["depth_noise"]["denoised"] is True
+
+
+def test_validation_and_calibration_targets_use_the_training_noise_estimate(box_arm_dataset, tmp_path, monkeypatch):
+    """The depth noise decides how targets are made (fits or not, the free-space margin): the
+    validation and bound-calibration poses, too few for an estimate of their own, take the
+    training data's; a given estimate is honoured over the poses' own."""
+    from selfmodel.data import Dataset
+    from selfmodel.normalizer import Normalizer
+    from selfmodel.run import RunFolder
+    from selfmodel.train import loop, preset_config, train
+    from selfmodel.train.samples import free_margin
+
+    made = []
+    init = loop._FastData.__init__
+
+    def spy(self, *a, **kw):
+        init(self, *a, **kw)
+        made.append((self.noise_m, self.free_margin_m, self.denoised))
+
+    monkeypatch.setattr(loop._FastData, "__init__", spy)
+    cfg = preset_config("fast", steps=2, threads=1, val_every_s=1e9, checkpoint_every_s=1e9,
+                        fast={"max_poses": 8, "samples": {"surface": 64, "near": 64, "uniform": 64}})
+    train(box_arm_dataset, tmp_path / "run", cfg, progress=False)
+    assert len(made) == 3  # training, validation, bound calibration
+    assert made[0][0] is not None and all(m == made[0] for m in made), made
+
+    ds = Dataset(box_arm_dataset)
+    norm = Normalizer.from_dict(RunFolder(tmp_path / "run").read_dict()["normalizer"])
+    idx = np.asarray(ds.split["train"][:3])
+    s = cfg.fast.samples
+    own = loop._FastData(ds, idx, norm, s, 0, False)
+    assert own.noise_m < s.denoise_min_noise_m and not own.denoised  # a clean cloud
+    told = loop._FastData(ds, idx, norm, s, 0, False, noise_m=0.005)
+    assert told.noise_m == 0.005 and told.denoised and told.free_margin_m == pytest.approx(free_margin(s, 0.005))
+    assert not np.array_equal(told.t, own.t)

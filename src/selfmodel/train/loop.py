@@ -198,17 +198,36 @@ def rig_cameras(ds: Dataset) -> tuple:
         return ()
 
 
+def _depth_noise(ds: Dataset, idx: np.ndarray, cfg: SampleConfig) -> float | None:
+    """How noisy the depth is (m): the median over a few of the poses ``idx`` of the largest
+    along-ray offset :func:`~.samples.denoise_along_rays` finds; None where the targets need no
+    estimate or the clouds carry no cameras."""
+    cameras = rig_cameras(ds)
+    if not ((cfg.denoise or cfg.free_margin_m is None) and cameras and ds.has_camera_ids and len(idx)):
+        return None
+    from .samples import denoise_along_rays
+
+    Ts = np.stack([c.T_world_camera() for c in cameras])
+    few = idx[np.unique(np.linspace(0, len(idx) - 1, min(6, len(idx))).astype(int))]
+    P, C = ds.gather("points_m", few), ds.gather("camera", few)
+    return float(np.median([denoise_along_rays(P[k], C[k], Ts, cfg.denoise_k, cfg.denoise_clip)[2].max()
+                            for k in range(len(few))]))
+
+
 class _FastData:
     """Training points, targets, their kinds and cameras of every train pose, in network
     units, computed once."""
 
     def __init__(self, ds: Dataset, idx: np.ndarray, norm: Normalizer, cfg: SampleConfig, seed: int, progress: bool,
-                 corrections=None):
+                 corrections=None, noise_m: "float | None | str" = "estimate"):
         """``corrections``: the cameras' estimated calibration errors (rotation vectors (C, 3)
         rad, translations (C, 3) m, pivot (3,) m; see :func:`~.samples.corrected_cloud`): the
         targets are made from the corrected clouds (so that the cameras agree where they see
         the same surface before any target is computed), and the samples carry camera -1 (no
-        correction is applied to them again)."""
+        correction is applied to them again). ``noise_m``: the depth noise the targets are made
+        for (:func:`_depth_noise`; None: unknown); ``"estimate"`` measures it on ``idx``.
+        Validation and calibration poses take the training data's, so that their targets are
+        made the same way as the ones the model learned from."""
         from tqdm import tqdm
 
         S = cfg.surface + cfg.near + cfg.uniform
@@ -220,17 +239,9 @@ class _FastData:
         cameras = rig_cameras(ds)
         has_ids = bool(cameras) and ds.has_camera_ids
         lo, hi = ds.bounds_m
-        self.noise_m = None
-        if (cfg.denoise or cfg.free_margin_m is None) and has_ids and len(idx):
-            # how noisy is the depth? the same fits on a few poses (a clean cloud skips them)
-            from .samples import denoise_along_rays
-
-            Ts = np.stack([c.T_world_camera() for c in cameras])
-            few = idx[np.unique(np.linspace(0, len(idx) - 1, min(6, len(idx))).astype(int))]
-            P, C = ds.gather("points_m", few), ds.gather("camera", few)
-            self.noise_m = float(np.median([denoise_along_rays(P[k], C[k], Ts, cfg.denoise_k, cfg.denoise_clip)[2].max()
-                                            for k in range(len(few))]))
-            if self.noise_m < cfg.denoise_min_noise_m:
+        self.noise_m = _depth_noise(ds, idx, cfg) if isinstance(noise_m, str) else noise_m
+        if (cfg.denoise or cfg.free_margin_m is None) and has_ids and self.noise_m is not None:
+            if self.noise_m < cfg.denoise_min_noise_m:  # a clean cloud: no fits
                 cfg = replace(cfg, denoise=False, fit_normals=False)
         # the free-space margin, tied to that noise (a fixed one where it is unknown)
         cfg = replace(cfg, free_margin_m=free_margin(cfg, self.noise_m))
@@ -494,13 +505,15 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
     val_idx = np.asarray(split["val"][: cfg.val_poses] or split["train"][: cfg.val_poses])
     t_prep = time.perf_counter()
     if cfg.preset == "fast":
-        fit_idx = _fit_indices(train_idx, cfg)[dist.rank :: dist.world]
+        all_fit = _fit_indices(train_idx, cfg)
+        fit_idx = all_fit[dist.rank :: dist.world]
+        noise_m = _depth_noise(ds, all_fit, cfg.fast.samples)  # every rank the same
         if record.get("targets", {}).get("frame") == REGISTERED_FRAME:
             record["camera_calibration"] = calib_cams.to_record(
                 norm.distance_to_world(1.0), norm.points_to_world(calib_cams.pivot.detach().cpu().numpy()))
         corr = _registered_corrections(record)
-        data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress, corr)
-        data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False, corr)
+        data_tr = _FastData(ds, fit_idx, norm, cfg.fast.samples, cfg.seed, progress, corr, noise_m)
+        data_va = _FastData(ds, val_idx, norm, cfg.fast.samples, cfg.seed + 1, False, corr, noise_m)
         if data_tr.noise_m is not None:  # what the targets were made from (see SampleConfig.denoise)
             record["depth_noise"] = {"estimated_m": round(data_tr.noise_m, 6), "denoised": data_tr.denoised,
                                      "free_margin_m": round(data_tr.free_margin_m, 6)}
@@ -673,7 +686,7 @@ def _make_evidence(model, calib, data_tr: "_FastData", ds: Dataset, split: dict,
         x = calib(x, torch.from_numpy(data_tr.cam[pick, :S]))
     grids, lows = build_evidence(model, x.numpy(), data_tr.q[pick], ec)
     val = np.asarray(split["val"][: ec.calibration_poses] or split["train"][: ec.calibration_poses])
-    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False, data_tr.corrections)
+    dv = _FastData(ds, val, norm, cfg.fast.samples, cfg.seed + 3, False, data_tr.corrections, data_tr.noise_m)
     xv = torch.from_numpy(dv.x)
     if calib is not None:
         xv = calib(xv, torch.from_numpy(dv.cam))
