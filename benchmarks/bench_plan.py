@@ -52,7 +52,8 @@ def run(quick: bool, work: Path) -> dict:
                 entry["ee_head"] = {"head": train_ee_head(found, False, cfg), "scratch": train_ee_head(found, True, cfg)}
             except SelfModelError as e:
                 entry["ee_head"] = {"error": str(e)}
-        subject = oracle_subject() if run_dir is None else load_subject(run_dir)
+        subject = oracle_subject() if run_dir is None else load_subject(run_dir)  # a fast run baked (the default)
+        entry["baked"] = bool(run_dir is not None and subject.model.baked)
         n_s = min(n, PAPER_TASKS) if name == "paper" else n
         entry["n"] = n_s
         for task, fn, kw in (
@@ -109,7 +110,7 @@ def render(r: dict) -> str:
         except (KeyError, TypeError):
             return "—"
 
-    hdr = "| Figure | " + " | ".join(names) + " | Paper | Target |"
+    hdr = "| Figure | " + " | ".join(f"{k} (baked)" if S[k].get("baked") else k for k in names) + " | Paper | Target |"
     sep = "|---|" + "---|" * (len(names) + 2)
     counts = ", ".join(f"{k}: {S[k].get('n', r['n'])}" for k in names)
     lines = [f"## Plan (wx200, the same seeded tasks for every model, scored in the true geometry; tasks: {counts})\n"]

@@ -49,13 +49,16 @@ def run(quick: bool, work: Path) -> dict:
             continue
         if not RunFolder(run_dir).ee_head.exists():
             train_ee_head(run_dir, False, EEHeadConfig(steps=3000))
+        from selfmodel.query.learned import LearnedSelfModel
+
+        baked = LearnedSelfModel.load(run_dir).bake().baked  # once, into the run's cache: both sides read it
         print(f"[bench plan_bound] {label}: {', '.join(MARGINS)} side by side ({n} tasks each)", flush=True)
         files = {name: work / f"plan_bound-{folder}-{i}.json" for i, name in enumerate(MARGINS)}
         codes = run_side_by_side([(_one, (str(run_dir), n, m, str(files[name]))) for name, m in MARGINS.items()])
         for code in codes:
             if code != 0:
                 raise SystemExit(f"planning failed (exit {code})")
-        res["runs"][label] = {"run": str(run_dir), **{name: json.loads(f.read_text()) for name, f in files.items()}}
+        res["runs"][label] = {"run": str(run_dir), "baked": baked, **{name: json.loads(f.read_text()) for name, f in files.items()}}
     return res
 
 
@@ -63,7 +66,9 @@ def render(r: dict) -> str:
     lines = [f"## Plan with the error bound (wx200, avoid the cube, {r['n']:,} seeded tasks, RRTConnect, min rule)\n",
              "Executed densely (2 mrad) in the true geometry; 'collision-free' counts the proposed plans that never "
              "touch the cube. The bound margin is the model's calibrated bound at every obstacle point plus a 15 mm "
-             "floor for the obstacle's 2 cm point spacing and the travel between checked states.\n",
+             "floor for the obstacle's 2 cm point spacing and the travel between checked states. A baked model "
+             "(the tasks' default) answers from its part grids, its bound widened by their largest departure "
+             "from the networks.\n",
              "| Model | Margin | Proposed | Collision-free (target: all) | Min clearance in ground truth (mm) | "
              "Time per plan, mean / median / p95 (s) |",
              "|---|---|---|---|---|---|"]
@@ -75,7 +80,7 @@ def render(r: dict) -> str:
             x = e[name]
             md = x.get("min_distance") or {}
             lines.append(
-                f"| {label} | {name} | {x['proposed']} / {r['n']} | {x['collision_free']} / {x['proposed']} | "
+                f"| {label}{' (baked)' if e.get('baked') else ''} | {name} | {x['proposed']} / {r['n']} | {x['collision_free']} / {x['proposed']} | "
                 f"{(md.get('mean') or 0) * 1e3:.1f} | {x['seconds']['mean']:.2f} / {x['median_seconds']:.2f} / "
                 f"{x['p95_seconds']:.2f} |")
     lines.append("")

@@ -189,7 +189,6 @@ def test_nested_options_reach_their_configs():
     [
         (["task", "touch-any"], "give --run RUN (a trained self-model) or --oracle"),
         (["task", "touch-any", "--run", "r", "--oracle"], "not both"),
-        (["task", "touch-any", "--oracle", "--bake"], "the oracle (--oracle) has none"),
         (["task", "touch-any", "--oracle", "--n", "0"], "--n must be at least 1; got 0"),
         (["task", "touch-any", "--oracle", "--starts", "0"], "touch option starts must be a positive integer"),
         (["task", "avoid", "--oracle", "--time-limit-s", "0"], "avoid option time_limit_s must be a positive number"),

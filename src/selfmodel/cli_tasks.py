@@ -52,9 +52,11 @@ class Task:
     """The joint-space descent (flags without a prefix)."""
     avoid: Annotated[AvoidOptions, tyro.conf.OmitArgPrefixes] = AvoidOptions()
     """The avoid task's collision check and planner (flags without a prefix)."""
-    bake: bool = False
-    """Answer from the run's part networks baked on grids (fast runs; about twice as fast, within
-    about 0.1 mm of the networks; the grids are kept in the run folder for the next command)."""
+    bake: bool = True
+    """Answer a fast run from its part networks baked on grids (about twice as fast, within about
+    0.1 mm of the networks, the bound widened by the difference; the grids are kept in the run
+    folder for the next command); --no-bake: from the networks themselves. A paper run and the
+    oracle have no part networks: they answer as they are."""
     threads: int = 1
     """torch CPU threads."""
     device: str = "cpu"
@@ -69,11 +71,9 @@ class Task:
         if self.threads < 1:
             raise SelfModelError(f"--threads must be at least 1; got {self.threads}")
         out = self.out or (Path(f"tasks-oracle-{self.robot}") if self.oracle else RunFolder(self.run).tasks)
-        if self.bake and self.oracle:
-            raise SelfModelError("--bake bakes a run's part networks: the oracle (--oracle) has none")
         set_threads(self.threads)
         subject = (oracle_subject(self.robot, self.device) if self.oracle
-                   else load_subject(self.run, self.device, data=self.data, bake=self.bake))
+                   else load_subject(self.run, self.device, data=self.data, bake=None if self.bake else False))
         res, files = run_task(subject, self.kind, out, self.n, self.seed, replace(self.touch, seed=self.seed), self.avoid,
                               overwrite=self.overwrite, progress=not self.quiet)
         print(markdown(res))

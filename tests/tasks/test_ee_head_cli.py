@@ -58,18 +58,23 @@ def test_cli_task_touch_any_on_oracle(tmp_path, capsys):
 
 
 def test_cli_task_on_a_baked_run(box_arm_run, tmp_path, capsys):
-    """--bake answers from the part grids, keeps them in the run folder, and says so in the result."""
+    """A fast run answers from its part grids by default, keeps them in the run folder, and says
+    so in the result; --no-bake answers from the networks and writes no grids."""
     import shutil
 
     from selfmodel.run import RunFolder
 
     run = tmp_path / "run"
     shutil.copytree(box_arm_run, run)
+    RunFolder(run).baked.unlink(missing_ok=True)
     out = tmp_path / "res"
-    assert main(["task", "touch-any", "--run", str(run), "--bake", "--n", "2", "--out", str(out), "--starts", "16",
-                 "--quiet"]) == 0
+    args = ["--n", "2", "--starts", "16", "--quiet"]
+    assert main(["task", "touch-any", "--run", str(run), "--no-bake", "--out", str(tmp_path / "nets"), *args]) == 0
+    res = json.loads((tmp_path / "nets" / "touch-any-n2-s0.json").read_text())
+    assert res["subject"].startswith("fast (") and not RunFolder(run).baked.exists()
+    assert main(["task", "touch-any", "--run", str(run), "--out", str(out), *args]) == 0
     res = json.loads((out / "touch-any-n2-s0.json").read_text())
-    assert "baked" in res["subject"] and len(res["rows"]) == 2
+    assert res["subject"].startswith("fast, baked (") and len(res["rows"]) == 2
     assert RunFolder(run).baked.exists()
 
 

@@ -81,18 +81,21 @@ def oracle_subject(robot_name: str = "wx200", device: str = "cpu") -> Subject:
     return Subject(model, f"oracle ({robot_name})", EEPredictor.exact(model), robot=robot)
 
 
-def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None = None, bake: bool = False) -> Subject:
+def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None = None,
+                 bake: bool | None = None) -> Subject:
     """The learned self-model of the run folder ``run`` (computing on ``device``), its EE head
     and scratch baseline when trained, and its training EE points (from its dataset; ``data``:
     that dataset moved elsewhere, which must open); the run's record is read once. ``bake``:
-    answer from the part networks baked on grids (:meth:`LearnedSelfModel.bake`, fast runs).
-    The exact oracle is :func:`oracle_subject`."""
+    answer from the part networks baked on grids (:meth:`LearnedSelfModel.bake`; about twice as
+    fast, within about 0.1 mm of the networks, the bound widened by the difference); None (the
+    default): bake a fast run, leave a paper run as it is; True: bake (a paper run has no part
+    networks: SelfModelError); False: the networks. The exact oracle is :func:`oracle_subject`."""
     folder = RunFolder(run)
     if not folder.exists():
         raise SelfModelError(f"no run at {folder.path} (expected {folder.record}); or use the exact oracle (--oracle)")
     record = folder.read()
     model = LearnedSelfModel.load(folder.path, record=record).to(device)
-    if bake:
+    if bake or (bake is None and model.preset == "fast"):
         model.bake()
     ee = EEPredictor.from_run(folder.path, model, record=record) if folder.ee_head.exists() else None
     scratch = EEPredictor.from_run(folder.path, scratch=True, record=record) if folder.ee_scratch.exists() else None
@@ -103,7 +106,7 @@ def load_subject(run: str | Path, device: str = "cpu", data: str | Path | None =
         if data is not None:
             raise
         train_ee = None
-    return Subject(model, f"{model.preset}{', baked' if bake else ''} ({folder.path})", ee, scratch, train_ee,
+    return Subject(model, f"{model.preset}{', baked' if model.baked else ''} ({folder.path})", ee, scratch, train_ee,
                    robot=load_robot(record.robot))
 
 
