@@ -667,6 +667,93 @@ class FastSDFNet(nn.Module):
             self.shapes.weights[-1][k].zero_()
             self.shapes.biases[-1][k].zero_()
 
+    def hand_over(self, joints, normalizer: Normalizer, steps: int = 400, points: int = 8192, lr: float = 1e-3,
+                  seed: int = 0) -> dict:
+        """Make room for parts added after the start (:meth:`add_found_joints`): each one's parent
+        was trained with that part's points as its own (a finger smeared over the hand it moves
+        on) and, where two parts overlap, the union takes the lower value: the new part, a ball
+        around its points, would never be the minimum there, so neither its shape nor its axis
+        would learn anything. So the parent gives up the region the new part's ball sweeps over
+        its joint's range: its residual network is fitted (``steps`` Adam steps on ``points``
+        samples, only that part's weights) to the CSG difference ``max(d_parent, -d_swept)``,
+        its values elsewhere kept. The data then decides who owns what again. Returns, per
+        joint, the parent part, how much the parent's values moved away from the swept region
+        (mean and p99, metres) and the share of points inside the new ball where the new part
+        is now the lower one."""
+        if self.cfg.kinematics != "chain":
+            raise ValueError("hand_over needs the 'chain' kinematics")
+        sh, ch = self.shapes, self.chain
+        dev = sh.bound_center.device
+        gen = torch.Generator(device=dev).manual_seed(int(seed))
+        report = {}
+        lo = torch.as_tensor(np.asarray(normalizer.q_lower_rad, np.float64), dtype=torch.float32, device=dev)
+        hi = torch.as_tensor(np.asarray(normalizer.q_upper_rad, np.float64), dtype=torch.float32, device=dev)
+        reach = float(self.cfg.residual_reach)
+        for j in (int(x) for x in joints):
+            c, par = j + 1, int(ch.parent[j]) + 1
+            with torch.no_grad():
+                # the new ball's centre, in the parent's frame, over the joint's range (the other
+                # joints at 0: the parent-to-child motion depends on this joint alone)
+                q = torch.zeros(64, ch.dof, device=dev)
+                q[:, j] = torch.linspace(0.0, 1.0, 64, device=dev) * (hi[j] - lo[j]) + lo[j]
+                R, t = ch(q)
+                R_rel = R[:, par].transpose(1, 2) @ R[:, c]  # child frame -> parent frame
+                t_rel = torch.einsum("nji,nj->ni", R[:, par], t[:, c] - t[:, par])
+                centre = sh.bound_center[c, 0]
+                path = R_rel @ centre + t_rel  # (64, 3)
+                r = sh.radius()[c, 0]
+
+                def swept(x):  # SDF of the union of the balls along the path
+                    return torch.cdist(x, path).amin(1) - r
+
+                def sample(n):
+                    u = torch.randn(n, 3, generator=gen, device=dev)
+                    u = u / u.norm(dim=-1, keepdim=True) * torch.rand(n, 1, generator=gen, device=dev) ** (1 / 3)
+                    return u
+
+                # a quarter around the sweep; the rest over the parent's acting region (to keep its
+                # values), two thirds of those near its surface, where its shape is
+                n_near = points // 4
+                near = path[torch.randint(0, len(path), (n_near,), generator=gen, device=dev)] + 2.0 * r * sample(n_near)
+                cand = sh.bound_center[par, 0] + (sh.radius()[par, 0] + 2.0 * reach) * sample(8 * points)
+                d_cand = sh.single(par, cand).abs()
+                n_surf = (points - n_near) * 2 // 3
+                surf = cand[d_cand.argsort()[:n_surf]]
+                far = cand[torch.randperm(len(cand), generator=gen, device=dev)[: points - n_near - n_surf]]
+                X = torch.cat([near, surf, far])
+                before = sh.single(par, X)
+                dS = swept(X)
+                target = torch.maximum(before, -dS)
+            params = [*sh.weights, *sh.biases]
+            keep = [p_.detach().clone() for p_ in params]
+            was = [p_.requires_grad for p_ in params]
+            for p_ in params:
+                p_.requires_grad_(True)
+            opt = torch.optim.Adam(params, lr=lr)
+            with torch.enable_grad():
+                for i in range(int(steps)):
+                    for g_ in opt.param_groups:  # cosine decay: the last steps settle the values kept
+                        g_["lr"] = lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * i / max(int(steps), 1))))
+                    opt.zero_grad(set_to_none=True)
+                    (sh.single(par, X) - target).abs().mean().backward()
+                    opt.step()
+            with torch.no_grad():
+                for p_, k0, g in zip(params, keep, was):  # only the parent's slice moves
+                    mask = torch.zeros(p_.shape[0], *([1] * (p_.ndim - 1)), dtype=torch.bool, device=dev)
+                    mask[par] = True
+                    p_.copy_(torch.where(mask, p_, k0))
+                    p_.requires_grad_(g)
+                change = (sh.single(par, X) - before).abs()[dS > 0.5 * r]  # away from the sweep
+                x_c = centre + 0.75 * r * sample(1024)  # inside the new ball, at joint values along the range
+                i = torch.randint(0, len(path), (1024,), generator=gen, device=dev)
+                x_p = torch.einsum("mij,mj->mi", R_rel[i], x_c) + t_rel[i]
+                won = (sh.single(c, x_c) < sh.single(par, x_p)).float().mean()
+            report[j] = {"parent_part": par,
+                         "kept_mean_m": float(normalizer.distance_to_world(change.mean())) if len(change) else 0.0,
+                         "kept_p99_m": float(normalizer.distance_to_world(change.quantile(0.99))) if len(change) else 0.0,
+                         "new_part_lower": float(won)}
+        return report
+
     @torch.no_grad()
     def init_from_observation(self, cloud_net: torch.Tensor, q_net: torch.Tensor) -> None:
         """Spread the parts' balls over one observed cloud (N, 3) at joints (dof,): centres at

@@ -631,13 +631,16 @@ def _rediscover(model, ds: Dataset, train_idx: np.ndarray, norm: Normalizer, cfg
     t0 = time.perf_counter()
     rec: dict = {"at_fraction": round(float(frac), 4)}
     try:
-        found = rediscover(model, ds, train_idx, norm, cfg.fast.chain_init, cfg.seed)
+        out = rediscover(model, ds, train_idx, norm, cfg.fast.chain_init, cfg.seed)
     except SelfModelError as e:
         rec["error"] = str(e)
-        found = None
-    if found is not None:
+        out = None
+    if out is not None:
+        found, handed = out
         rec.update(found.to_dict())
         rec["names"] = [ds.joint_names[j] for j in found.joints]
+        rec["hand_over"] = {ds.joint_names[j]: {k: round(v, 6) if isinstance(v, float) else v for k, v in r.items()}
+                            for j, r in handed.items()}
     rec["seconds"] = round(time.perf_counter() - t0, 2)
     return rec
 

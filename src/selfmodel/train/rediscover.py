@@ -38,9 +38,12 @@ def part_frames(model, normalizer: Normalizer, q_rad: np.ndarray, chunk: int = 4
 
 
 def rediscover(model, ds, train_idx: np.ndarray, normalizer: Normalizer, cfg: ChainInitConfig = ChainInitConfig(),
-               seed: int = 0) -> FoundJoints | None:
+               seed: int = 0) -> tuple[FoundJoints, dict] | None:
     """Look again for the model's unobserved joints in its own frames; add the ones found to
-    the model. None when it has none to look for (or no learned tree)."""
+    the model, and let their parents give up the regions the new parts sweep
+    (:meth:`~selfmodel.model.fast.FastSDFNet.hand_over`: otherwise a part trained with the new
+    part's points keeps them). Returns what was found and the hand-over's report per joint;
+    None when there is nothing to look for (or no learned tree)."""
     if model.cfg.kinematics != "chain" or bool(model.chain.observed.all()):
         return None
     ch = model.chain
@@ -50,4 +53,4 @@ def rediscover(model, ds, train_idx: np.ndarray, normalizer: Normalizer, cfg: Ch
                                    ch.axis.detach().double().cpu().numpy(),
                                    normalizer.points_to_world(ch.point.detach().double().cpu().numpy()), cfg, seed)
     model.add_found_joints(found, normalizer)
-    return found
+    return found, model.hand_over(found.joints, normalizer, seed=seed)
