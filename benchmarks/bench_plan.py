@@ -67,7 +67,9 @@ def run(quick: bool, work: Path) -> dict:
             try:
                 out = fn(subject, n_s, seed, **kw)
                 for r in out.get("rules", {}).values():
-                    r.pop("rows", None)  # keep the stored result small: summaries only
+                    secs = sorted(x["seconds"] for x in r.pop("rows", None) or [] if x.get("seconds") is not None)
+                    if secs:  # the tail too (the stored result keeps summaries only)
+                        r["seconds"]["p95"] = secs[min(len(secs) - 1, int(0.95 * len(secs)))]
                 if task != "touch_ee":
                     out.pop("rows", None)
                 else:
@@ -171,7 +173,8 @@ def render(r: dict) -> str:
                 R = t["rules"][rule]
                 pct = f" ({100.0 * R['collision_free'] / R['proposed']:.1f}%)" if R["proposed"] else ""
                 return (f"{R['proposed']}/{t['n']} proposed, {R['collision_free']}/{R['proposed']} free{pct}, "
-                        f"EE {_m(R['ee_error'])}, {R['seconds']['mean']:.2f} s")
+                        f"EE {_m(R['ee_error'])}, {R['seconds']['mean']:.2f} s"
+                        + (f" (median {R['seconds']['median']:.2f}, p95 {R['seconds']['p95']:.2f})" if "p95" in R["seconds"] else ""))
             if not any(rule in (S[n_].get(task) or {}).get("rules", {}) for n_ in names):
                 continue
             c = next((S[n_][task]["rules"][rule]["checker"] for n_ in names if rule in (S[n_].get(task) or {}).get("rules", {})), {})
