@@ -275,7 +275,7 @@ def test_fingers_reported_unobserved_are_found_in_finer_frames():
 def test_a_short_slide_is_not_taken_for_a_turn_about_a_far_line():
     """A finger's short slide (4 cm) is imitated by a turn through 0.04 rad about a line a metre
     away: at the voxels' resolution the two undo the motion equally well, and a turn with its
-    extra freedom (a line, not a direction) can score a little higher on noise. The tie goes
+    extra freedom (a line, not a direction) can score higher on a smeared part. The tie goes
     to the slide, the joint the data show. A genuine turn (a link swinging about its own end,
     through two radians) keeps its type even when a slide scores nearly as well (the control)."""
     from types import SimpleNamespace
@@ -299,9 +299,9 @@ def test_a_short_slide_is_not_taken_for_a_turn_about_a_far_line():
     turn_gain = _LineSearch(vox, P, qp, cfg, False, gain_only=True).score(turn_axis, turn_point)
     assert turn_gain > 0.9 * slide_gain  # the premise: the far turn undoes the slide about as well
     slide = (1.0, True, slide_axis, P.mean(0))
-    turn = (1.05, False, turn_axis, turn_point)  # ... and scores a little higher
-    assert _Estimator._simpler(est, turn, slide, P, qp)[1]
-    assert not _Estimator._simpler(est, (1.2, False, turn_axis, turn_point), slide, P, qp)[1]  # a clear win stays a turn
+    for lead in (1.05, 1.2, 1.6):  # ... and scores higher, on its extra freedom
+        assert _Estimator._simpler(est, (lead, False, turn_axis, turn_point), slide, P, qp)[1], lead
+    assert not _Estimator._simpler(est, (2.5, False, turn_axis, turn_point), slide, P, qp)[1]  # a clear win stays a turn
     # the control: a 10 cm link swinging about its own end through two radians
     q2 = rng.uniform(-1.0, 1.0, 300)
     link = np.concatenate([_box_points(rng, (0.05, 0.0, 0.3), (0.05, 0.01, 0.01), 40) for _ in q2])

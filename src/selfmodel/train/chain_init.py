@@ -130,10 +130,16 @@ class ChainInitConfig:
     tie_margin: float = 0.1
     """A joint goes to an ancestor of its best frame when that frame's gain is within this fraction
     of the best (the tree nearest the base that explains the data)."""
-    slide_margin: float = 0.1
+    slide_margin: float = 0.5
     """A joint is a slide when its best slide gains within this fraction of its best turn and that
     turn, over the joint's range, moves its points as a translation would to within a voxel (a
-    short slide is imitated by a small turn about a far line)."""
+    short slide is imitated by a small turn about a far line). Such a turn is a translation at
+    the voxels' resolution, with two more degrees of freedom (a line, not a direction; its
+    distance sets how fast the part moves per unit of the joint) to fit a part smeared with its
+    neighbours: at 0.1 a finger found partway through training (the panda's) was still taken for
+    a turn about a line 0.7 m away, moving it at 0.7 of the slide's rate. A genuine turn over a
+    range of a radian or more moves any part wider than a few millimetres by more than a voxel
+    from a translation, so this margin does not reach it."""
     reparent_margin: float = 0.25
     """A joint moves to another parent frame when its part's points get this fraction more
     concentrated there."""
