@@ -682,6 +682,8 @@ class FastSDFNet(nn.Module):
         is now the lower one."""
         if self.cfg.kinematics != "chain":
             raise ValueError("hand_over needs the 'chain' kinematics")
+        if self.shapes.baked:
+            raise ValueError("hand_over fits the part networks: unbake first")
         sh, ch = self.shapes, self.chain
         dev = sh.bound_center.device
         gen = torch.Generator(device=dev).manual_seed(int(seed))
