@@ -124,6 +124,10 @@ def test_a_bake_is_kept_in_the_run_folder_until_the_parts_change(box_arm_run, tm
     first = LearnedSelfModel.load(run).bake(24)
     assert cache.exists()
     grid = first.net.shapes.baked_grid.clone()
+    from selfmodel.train.checkpoint import load_tensors
+
+    saved = load_tensors(cache)  # 16-bit steps: half the bytes of the float32 grids
+    assert saved["grid_steps"].dtype == torch.int16 and cache.stat().st_size < 0.55 * grid.numel() * 4
     again = LearnedSelfModel.load(run)
     calls = []
     again.net.shapes.bake = lambda *a, **k: calls.append(a)  # a cache hit evaluates no network

@@ -35,3 +35,18 @@ def test_gain_zero_makes_the_body_ignore_the_command(box_arm_run):
         m.net.chain.angle_gain.fill_(1.0)
         m.net.chain.angle_offset.zero_()
     np.testing.assert_allclose(m.sdf(p, np.array([0.7])), stuck_a, atol=1e-5)
+
+
+def test_every_network_names_its_calibration_parameters():
+    """The training asks the model, whatever its kind, which parameters correct the joint
+    readings: the chain's gain and offset, none for the pose MLP or the paper's network."""
+    from selfmodel.model.registry import build_model, model_config_for
+    from selfmodel.normalizer import Normalizer
+
+    norm = Normalizer((-0.5,) * 3, (0.5,) * 3, (-1.0, -2.0), (1.0, 2.0))
+    chain = build_model("fast", norm)
+    got = chain.calibration_parameters()
+    assert [id(p) for p in got] == [id(chain.chain.angle_gain), id(chain.chain.angle_offset)]
+    mlp = build_model("fast", norm, {**model_config_for("fast"), "kinematics": "mlp"})
+    assert mlp.calibration_parameters() == []
+    assert build_model("paper", norm).calibration_parameters() == []

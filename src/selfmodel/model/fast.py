@@ -237,6 +237,24 @@ class PoseMLP(nn.Module):
         return rotation_6d(r6[..., :3], r6[..., 3:]), out[..., 6:]
 
 
+def _quantize(grid: torch.Tensor, low: torch.Tensor | None = None, step: torch.Tensor | None = None):
+    """Baked grids (K, 1, n, n, n) -> int16 steps of the same shape, each part's lowest value
+    (K,) and its step (K,): 65,535 steps between a part's lowest and highest value (or the
+    ``low`` and ``step`` given: a grid already on them comes back as the same steps)."""
+    flat = grid.reshape(grid.shape[0], -1).float()
+    if low is None or step is None:
+        low, high = flat.amin(1), flat.amax(1)
+        step = ((high - low) / 65534.0).clamp_min(1e-12)
+    steps = torch.round((flat - low[:, None]) / step[:, None]).clamp_(0, 65534) - 32767.0
+    return steps.to(torch.int16).reshape(grid.shape), low, step
+
+
+def _dequantize(steps: torch.Tensor, low: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """The values of :func:`_quantize`'s steps (float32, the steps' shape)."""
+    shape = [-1] + [1] * (steps.ndim - 1)
+    return (steps.float() + 32767.0) * step.float().reshape(shape) + low.float().reshape(shape)
+
+
 class PartShapes(nn.Module):
     """K small SDF networks on Fourier features, evaluated together with batched matmuls.
 
@@ -271,6 +289,9 @@ class PartShapes(nn.Module):
         self.register_buffer("baked_centre", None, persistent=False)
         self.register_buffer("baked_half", None, persistent=False)
         self.register_buffer("baked_error", None, persistent=False)
+        # each part's lowest grid value and 16-bit step (K,): the grids are kept on those steps
+        self.register_buffer("baked_low", None, persistent=False)
+        self.register_buffer("baked_step", None, persistent=False)
 
     def _fill_max_radius(self, state_dict, prefix, *args, **kwargs) -> None:
         """Weights saved before the cap existed load uncapped."""
@@ -331,7 +352,11 @@ class PartShapes(nn.Module):
                 u = u / u.norm(dim=-1, keepdim=True) * torch.rand(check_points, 1, generator=gen, device=dev) ** (1 / 3)
                 X = centre[k] + half[k] * u
                 checks.append((X, self._mlp(k, X)))
-            self.baked_grid, self.baked_centre, self.baked_half = torch.stack(grids), centre, half
+            # kept at the 16-bit steps it is saved with (:meth:`baked_state`), so a grid read
+            # back from a file is this one exactly and the departure below covers the rounding
+            steps, self.baked_low, self.baked_step = _quantize(torch.stack(grids))
+            self.baked_grid = _dequantize(steps, self.baked_low, self.baked_step)
+            self.baked_centre, self.baked_half = centre, half
             errors = [(self._lookup(k, X) - exact).abs().max() for k, (X, exact) in enumerate(checks)]
         self.baked_error = torch.stack(errors)
 
@@ -346,26 +371,36 @@ class PartShapes(nn.Module):
         return h.hexdigest()
 
     def baked_state(self) -> dict[str, torch.Tensor]:
-        """The grids of :meth:`bake` as tensors to save (:meth:`load_baked` reads them)."""
+        """The grids of :meth:`bake` as tensors to save (:meth:`load_baked` reads them): each
+        part's grid as 16-bit steps between its lowest and highest value (half the bytes of
+        float32; :meth:`bake` already rounded the values to those steps)."""
         if self.baked_grid is None:
             raise ValueError("nothing is baked")
-        return {"grid": self.baked_grid, "centre": self.baked_centre, "half": self.baked_half, "error": self.baked_error}
+        steps, low, step = _quantize(self.baked_grid, self.baked_low, self.baked_step)
+        return {"grid_steps": steps, "grid_low": low, "grid_step": step, "centre": self.baked_centre,
+                "half": self.baked_half, "error": self.baked_error}
 
     def load_baked(self, state: dict[str, torch.Tensor]) -> None:
         """Bake from saved grids (:meth:`baked_state`); ValueError when they do not fit the parts."""
         K = self.parts
-        g, c, h, e = (state.get(k) for k in ("grid", "centre", "half", "error"))
+        steps, low, step = (state.get(k) for k in ("grid_steps", "grid_low", "grid_step"))
+        if (steps is None or low is None or step is None or steps.dtype != torch.int16 or steps.ndim != 5
+                or tuple(low.shape) != (steps.shape[0],) or tuple(step.shape) != (steps.shape[0],)):
+            raise ValueError("the saved grids do not fit this model's parts")
+        g = _dequantize(steps, low, step)
+        c, h, e = (state.get(k) for k in ("centre", "half", "error"))
         if (g is None or c is None or h is None or e is None or g.ndim != 5 or g.shape[:2] != (K, 1)
                 or len(set(g.shape[2:])) != 1 or tuple(c.shape) != (K, 3) or tuple(h.shape) != (K, 1)
                 or tuple(e.shape) != (K,)):
             raise ValueError("the saved grids do not fit this model's parts")
         dev = self.bound_center.device
-        self.baked_grid, self.baked_centre, self.baked_half, self.baked_error = (
-            t.to(device=dev, dtype=torch.float32) for t in (g, c, h, e))
+        self.baked_grid, self.baked_centre, self.baked_half, self.baked_error, self.baked_low, self.baked_step = (
+            t.to(device=dev, dtype=torch.float32) for t in (g, c, h, e, low, step))
 
     def unbake(self) -> None:
         """Read the residuals from the networks again."""
         self.baked_grid = self.baked_centre = self.baked_half = self.baked_error = None
+        self.baked_low = self.baked_step = None
 
     def _lookup(self, k: int | None, x: torch.Tensor) -> torch.Tensor:
         """Residuals from the baked grids: part ``k`` at points (M, 3) -> (M,), or every part
@@ -563,6 +598,13 @@ class FastSDFNet(nn.Module):
         else:
             raise ValueError(f"unknown kinematics {cfg.kinematics!r}")
         self.shapes = PartShapes(self.parts, cfg, g)
+
+    def calibration_parameters(self) -> list[nn.Parameter]:
+        """The joint-reading corrections the training may learn (the chain's per-joint
+        offsets); none with the ``mlp`` kinematics, which has no joints to correct."""
+        if isinstance(self.chain, ChainKinematics):
+            return list(self.chain.calibration_parameters())
+        return []
 
     def joints_rad(self, q_net: torch.Tensor) -> torch.Tensor:
         """The chain turns by true angles: network units back to radians (the normalizer's map)."""

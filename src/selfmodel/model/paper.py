@@ -118,6 +118,11 @@ class PaperSDFNet(nn.Module):
         )
         self.head = siren_init_(nn.Linear(c.fusion_features, 1), c.w0, first=False)
 
+    def calibration_parameters(self) -> list[nn.Parameter]:
+        """The joint-reading corrections the training may learn: none (the published network
+        has no joints to correct; :class:`selfmodel.model.fast.FastSDFNet` has)."""
+        return []
+
     def kinematic(self, q_net: torch.Tensor) -> torch.Tensor:
         """Kinematic features ``K(q)``: ``(B, dof) -> (B, kinematic_features)``, once per pose."""
         if q_net.ndim != 2 or q_net.shape[-1] != self.dof:

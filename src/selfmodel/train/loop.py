@@ -438,7 +438,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.preset, norm, record["model_config"], seed=cfg.seed).to(dev)
-    calib = list(model.chain.calibration_parameters()) if hasattr(getattr(model, "chain", None), "calibration_parameters") else []
+    calib = model.calibration_parameters()
     if calib and init_from is None and not cfg.fast.calibrate_joints:
         for p_ in calib:  # trust the joint encoders when learning from scratch
             p_.requires_grad_(False)
