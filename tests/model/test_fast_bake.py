@@ -142,5 +142,31 @@ def test_a_bake_is_kept_in_the_run_folder_until_the_parts_change(box_arm_run, tm
     assert other.net.shapes.baked_grid.shape[-1] == 16
     cache.write_bytes(b"not a safetensors file")
     rebuilt = LearnedSelfModel.load(run).bake(24)
-    assert torch.allclose(rebuilt.net.shapes.baked_grid, grid)
+    assert (rebuilt.net.shapes.baked_grid.int() - grid.int()).abs().max() <= 1  # made again (threads may round apart)
     assert cache in RunFolder(run).owned()[0]  # train --overwrite removes it with the weights
+
+
+def test_the_grid_lookup_is_grid_samples_trilinear_interpolation():
+    """The baked lookup (gathers on 16-bit steps) against torch's grid_sample on the same
+    values as float32 (align_corners, border padding): values and point gradients, inside the
+    cubes and beyond their faces, for one cube and for several stored one after another."""
+    from selfmodel.model.fast import _quantize, _trilinear
+
+    g = torch.Generator().manual_seed(0)
+    K, n = 3, 9
+    steps, low, step = _quantize(torch.randn(K, 1, n, n, n, generator=g))
+    values = (steps.float() + 32767.0) * step.reshape(-1, 1, 1, 1, 1) + low.reshape(-1, 1, 1, 1, 1)
+    u = (torch.rand(K, 500, 3, generator=g) * 2.6 - 1.3).requires_grad_(True)
+    ref = torch.nn.functional.grid_sample(values, u[:, None, None], align_corners=True, padding_mode="border").reshape(K, 500)
+    flat = steps.reshape(-1)
+    offset = (torch.arange(K) * n**3).repeat_interleave(500)
+    got = (_trilinear(flat, n, u.reshape(-1, 3), offset).reshape(K, 500) + 32767.0) * step[:, None] + low[:, None]
+    assert torch.allclose(got, ref, atol=1e-5)
+    w = torch.randn(K, 500, generator=g)
+    g_ref, = torch.autograd.grad((ref * w).sum(), u)
+    g_got, = torch.autograd.grad((got * w).sum(), u)
+    assert torch.allclose(g_got, g_ref, atol=1e-3 * float(g_ref.abs().max()))
+    outside = (u.detach().abs() > 1.0).any(-1)
+    assert outside.any() and (~outside).any()
+    one = (_trilinear(flat, n, u[1].detach(), n**3) + 32767.0) * step[1] + low[1]
+    assert torch.allclose(one, ref[1].detach(), atol=1e-5)

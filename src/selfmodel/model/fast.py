@@ -237,22 +237,41 @@ class PoseMLP(nn.Module):
         return rotation_6d(r6[..., :3], r6[..., 3:]), out[..., 6:]
 
 
-def _quantize(grid: torch.Tensor, low: torch.Tensor | None = None, step: torch.Tensor | None = None):
+def _quantize(grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Baked grids (K, 1, n, n, n) -> int16 steps of the same shape, each part's lowest value
-    (K,) and its step (K,): 65,535 steps between a part's lowest and highest value (or the
-    ``low`` and ``step`` given: a grid already on them comes back as the same steps)."""
+    (K,) and its step (K,): 65,535 steps between a part's lowest and highest value; a value
+    is ``(steps + 32767) * step + low``."""
     flat = grid.reshape(grid.shape[0], -1).float()
-    if low is None or step is None:
-        low, high = flat.amin(1), flat.amax(1)
-        step = ((high - low) / 65534.0).clamp_min(1e-12)
+    low, high = flat.amin(1), flat.amax(1)
+    step = ((high - low) / 65534.0).clamp_min(1e-12)
     steps = torch.round((flat - low[:, None]) / step[:, None]).clamp_(0, 65534) - 32767.0
     return steps.to(torch.int16).reshape(grid.shape), low, step
 
 
-def _dequantize(steps: torch.Tensor, low: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """The values of :func:`_quantize`'s steps (float32, the steps' shape)."""
-    shape = [-1] + [1] * (steps.ndim - 1)
-    return (steps.float() + 32767.0) * step.float().reshape(shape) + low.float().reshape(shape)
+def _trilinear(flat: torch.Tensor, n: int, u: torch.Tensor, offset) -> torch.Tensor:
+    """Trilinear interpolation in cubes of n^3 nodes stored one after another in ``flat``
+    (depth z, height y, width x, as ``grid_sample`` orders them): points ``u`` (M, 3) in a
+    cube's [-1, 1]^3 (x, y, z; the corner nodes at +-1, as ``align_corners``), clamped to the
+    cube (``padding_mode="border"``), of the cube that starts at ``offset`` (an int or (M,)).
+    Differentiable in ``u``. Eight gathers and seven lerps: on the CPU about twice as fast as
+    ``grid_sample`` on float32 for points at random, whose reads miss the cache (int16 nodes
+    are half the bytes to miss)."""
+    s = ((u + 1.0) * (0.5 * (n - 1))).clamp(0.0, n - 1.0)
+    with torch.no_grad():
+        i0 = s.floor().clamp_(max=n - 2)
+        i = i0.to(torch.int64)
+        base = i[:, 0] + n * (i[:, 1] + n * i[:, 2]) + offset
+    f = s - i0
+    fx, fy, fz = f.unbind(1)
+
+    def at(o: int) -> torch.Tensor:
+        return flat.take(base + o if o else base).float()
+
+    c00 = torch.lerp(at(0), at(1), fx)
+    c10 = torch.lerp(at(n), at(n + 1), fx)
+    c01 = torch.lerp(at(n * n), at(n * n + 1), fx)
+    c11 = torch.lerp(at(n * n + n), at(n * n + n + 1), fx)
+    return torch.lerp(torch.lerp(c00, c10, fy), torch.lerp(c01, c11, fy), fz)
 
 
 class PartShapes(nn.Module):
@@ -352,10 +371,10 @@ class PartShapes(nn.Module):
                 u = u / u.norm(dim=-1, keepdim=True) * torch.rand(check_points, 1, generator=gen, device=dev) ** (1 / 3)
                 X = centre[k] + half[k] * u
                 checks.append((X, self._mlp(k, X)))
-            # kept at the 16-bit steps it is saved with (:meth:`baked_state`), so a grid read
-            # back from a file is this one exactly and the departure below covers the rounding
-            steps, self.baked_low, self.baked_step = _quantize(torch.stack(grids))
-            self.baked_grid = _dequantize(steps, self.baked_low, self.baked_step)
+            # kept as 16-bit steps (:func:`_quantize`), in memory as in a saved file: half the
+            # bytes of float32, so a lookup's random reads miss the cache half as often, a grid
+            # read back from a file is this one exactly, and the departure below covers the rounding
+            self.baked_grid, self.baked_low, self.baked_step = _quantize(torch.stack(grids))
             self.baked_centre, self.baked_half = centre, half
             errors = [(self._lookup(k, X) - exact).abs().max() for k, (X, exact) in enumerate(checks)]
         self.baked_error = torch.stack(errors)
@@ -372,12 +391,12 @@ class PartShapes(nn.Module):
 
     def baked_state(self) -> dict[str, torch.Tensor]:
         """The grids of :meth:`bake` as tensors to save (:meth:`load_baked` reads them): each
-        part's grid as 16-bit steps between its lowest and highest value (half the bytes of
-        float32; :meth:`bake` already rounded the values to those steps)."""
+        part's grid as 16-bit steps between its lowest and highest value, as :meth:`bake`
+        keeps it (half the bytes of float32)."""
         if self.baked_grid is None:
             raise ValueError("nothing is baked")
-        steps, low, step = _quantize(self.baked_grid, self.baked_low, self.baked_step)
-        return {"grid_steps": steps, "grid_low": low, "grid_step": step, "centre": self.baked_centre,
+        return {"grid_steps": self.baked_grid, "grid_low": self.baked_low, "grid_step": self.baked_step,
+                "centre": self.baked_centre,
                 "half": self.baked_half, "error": self.baked_error}
 
     def load_baked(self, state: dict[str, torch.Tensor]) -> None:
@@ -387,15 +406,14 @@ class PartShapes(nn.Module):
         if (steps is None or low is None or step is None or steps.dtype != torch.int16 or steps.ndim != 5
                 or tuple(low.shape) != (steps.shape[0],) or tuple(step.shape) != (steps.shape[0],)):
             raise ValueError("the saved grids do not fit this model's parts")
-        g = _dequantize(steps, low, step)
         c, h, e = (state.get(k) for k in ("centre", "half", "error"))
-        if (g is None or c is None or h is None or e is None or g.ndim != 5 or g.shape[:2] != (K, 1)
-                or len(set(g.shape[2:])) != 1 or tuple(c.shape) != (K, 3) or tuple(h.shape) != (K, 1)
-                or tuple(e.shape) != (K,)):
+        if (c is None or h is None or e is None or steps.shape[:2] != (K, 1) or len(set(steps.shape[2:])) != 1
+                or steps.shape[-1] < 2 or tuple(c.shape) != (K, 3) or tuple(h.shape) != (K, 1) or tuple(e.shape) != (K,)):
             raise ValueError("the saved grids do not fit this model's parts")
         dev = self.bound_center.device
-        self.baked_grid, self.baked_centre, self.baked_half, self.baked_error, self.baked_low, self.baked_step = (
-            t.to(device=dev, dtype=torch.float32) for t in (g, c, h, e, low, step))
+        self.baked_centre, self.baked_half, self.baked_error, self.baked_low, self.baked_step = (
+            t.to(device=dev, dtype=torch.float32) for t in (c, h, e, low, step))
+        self.baked_grid = steps.to(device=dev).contiguous()
 
     def unbake(self) -> None:
         """Read the residuals from the networks again."""
@@ -405,14 +423,17 @@ class PartShapes(nn.Module):
     def _lookup(self, k: int | None, x: torch.Tensor) -> torch.Tensor:
         """Residuals from the baked grids: part ``k`` at points (M, 3) -> (M,), or every part
         (``k`` None) at its points (K, M, 3) -> (K, M)."""
+        n = self.baked_grid.shape[-1]
+        flat = self.baked_grid.reshape(-1)
         if k is None:
+            K, M = x.shape[0], x.shape[1]
             u = (x.float() - self.baked_centre[:, None]) / self.baked_half[:, None]
-            out = torch.nn.functional.grid_sample(self.baked_grid, u[:, None, None], align_corners=True, padding_mode="border")
-            return out.reshape(x.shape[0], x.shape[1])
+            offset = (torch.arange(K, device=x.device) * n**3).repeat_interleave(M)
+            steps = _trilinear(flat, n, u.reshape(K * M, 3), offset).reshape(K, M)
+            return (steps + 32767.0) * self.baked_step[:, None] + self.baked_low[:, None]
         u = (x.float() - self.baked_centre[k]) / self.baked_half[k]
-        out = torch.nn.functional.grid_sample(self.baked_grid[k : k + 1], u.reshape(1, 1, 1, -1, 3), align_corners=True,
-                                              padding_mode="border")
-        return out.reshape(-1)
+        steps = _trilinear(flat, n, u, k * n**3)
+        return (steps + 32767.0) * self.baked_step[k] + self.baked_low[k]
 
     def _mlp(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Residual of part ``k`` at its points (M, 3) -> (M,)."""
