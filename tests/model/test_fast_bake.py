@@ -170,3 +170,16 @@ def test_the_grid_lookup_is_grid_samples_trilinear_interpolation():
     assert outside.any() and (~outside).any()
     one = (_trilinear(flat, n, u[1].detach(), n**3) + 32767.0) * step[1] + low[1]
     assert torch.allclose(one, ref[1].detach(), atol=1e-5)
+
+
+def test_the_grid_lookup_indexes_cubes_beyond_float32_integers():
+    """Cubes of more than 2^24 nodes (the bake allows 512 a side): node indices stay exact."""
+    from selfmodel.model.fast import _trilinear
+
+    n = 258
+    flat = (torch.arange(n**3) % 30011).to(torch.int16)
+    i = torch.tensor([[n - 1, n - 1, n - 1], [n - 2, n - 3, n - 1], [0, 1, n - 1], [5, n - 1, 7]])
+    u = i.double() * (2.0 / (n - 1)) - 1.0
+    got = _trilinear(flat, n, u.float(), 0)
+    want = flat[i[:, 0] + n * (i[:, 1] + n * i[:, 2])].float()
+    assert torch.allclose(got, want, atol=1.0)

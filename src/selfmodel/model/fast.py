@@ -248,6 +248,15 @@ def _quantize(grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     return steps.to(torch.int16).reshape(grid.shape), low, step
 
 
+def _norm3(d: torch.Tensor) -> torch.Tensor:
+    """|d| over the last axis of (M, 3) vectors. Without gradients, as a product with ones
+    and a root in place (a norm over a last axis of 3 runs several times slower on the CPU);
+    with them, ``norm`` (its gradient at 0 is 0, the root's would be infinite)."""
+    if torch.is_grad_enabled() and d.requires_grad:
+        return d.norm(dim=-1)
+    return (d * d).mm(d.new_ones(3, 1)).squeeze(1).sqrt_()
+
+
 def _trilinear(flat: torch.Tensor, n: int, u: torch.Tensor, offset) -> torch.Tensor:
     """Trilinear interpolation in cubes of n^3 nodes stored one after another in ``flat``
     (depth z, height y, width x, as ``grid_sample`` orders them): points ``u`` (M, 3) in a
@@ -259,10 +268,13 @@ def _trilinear(flat: torch.Tensor, n: int, u: torch.Tensor, offset) -> torch.Ten
     s = ((u + 1.0) * (0.5 * (n - 1))).clamp(0.0, n - 1.0)
     with torch.no_grad():
         i0 = s.floor().clamp_(max=n - 2)
-        i = i0.to(torch.int64)
-        base = i[:, 0] + n * (i[:, 1] + n * i[:, 2]) + offset
-    f = s - i0
-    fx, fy, fz = f.unbind(1)
+        # the node's index in its cube as one product (exact: float32 holds every integer
+        # below 2^24, float64 for larger cubes); column arithmetic on an (M, 3) array is
+        # several times slower on the CPU
+        i = i0 if n**3 <= 2**24 else i0.double()
+        base = i.mm(torch.tensor([[1.0], [n], [n * n]], dtype=i.dtype, device=i.device)).squeeze(1).to(torch.int64)
+        base += offset
+    fx, fy, fz = (s - i0).unbind(1)
 
     def at(o: int) -> torch.Tensor:
         return flat.take(base + o if o else base).float()
@@ -549,7 +561,9 @@ class PartShapes(nn.Module):
         value near its ball is measured exactly in :meth:`_sparse`)."""
         B, N, _ = x_world.shape
         c_world = t + torch.einsum("bkij,kj->bki", R, self.bound_center[:, 0].to(R.dtype))  # (B, K, 3)
-        sq = (x_world * x_world).sum(-1).unsqueeze(1) + (c_world * c_world).sum(-1).unsqueeze(2)
+        # |x|^2 as a product with ones: a sum over a last axis of 3 runs 4x slower on the CPU
+        x_sq = (x_world * x_world).reshape(B * N, 3).mm(x_world.new_ones(3, 1)).reshape(B, 1, N)
+        sq = x_sq + (c_world * c_world).sum(-1).unsqueeze(2)
         ball = torch.baddbmm(sq, c_world, x_world.transpose(1, 2), alpha=-2.0)
         radius = self.radius().to(ball.dtype)
         # the square is clamped above 0: rounding makes it 0 or below within about 1e-3 of a
@@ -592,7 +606,7 @@ class PartShapes(nn.Module):
                     b = torch.div(idx, N, rounding_mode="floor")
                     xp = torch.einsum("mji,mj->mi", R[:, k].index_select(0, b), xs - t[:, k].index_select(0, b))
                 # near its ball the part's distance is measured exactly, in its frame
-                bs = (xp - self.bound_center[k].to(xp.dtype)).norm(dim=-1) - radius[k].to(xp.dtype)
+                bs = _norm3(xp - self.bound_center[k].to(xp.dtype)) - radius[k].to(xp.dtype)
             parts.append((k, idx, bs + _fade(bs, reach) * self._mlp(k, xp)))
         return flat, cand, near, parts
 
