@@ -51,16 +51,23 @@ def test_dense_and_selected_paths_agree_in_values_and_gradients(box_arm_run, mon
     lo, hi = m.bounds_m
     p = torch.as_tensor(m.normalizer.points_to_net(rng.uniform(lo, hi, (300, 3))), dtype=torch.float32)
     x_part = p[None].repeat(shapes.parts, 1, 1).requires_grad_(True)
-    outs = []
-    for rows in (0, 10 ** 9):  # selections only, dense only
-        monkeypatch.setattr(type(shapes), "DENSE_ROWS", rows)
-        d = shapes(x_part)
-        (g,) = torch.autograd.grad(d.sum(), x_part)
-        outs.append((d.detach(), g))
-    (d0, g0), (d1, g1) = outs
-    near = (x_part.detach() - shapes.bound_center).norm(dim=-1) - shapes.radius() < 2 * m.net.cfg.residual_reach
-    assert near.any() and (~near).any()  # both kinds of point are in the test
-    assert torch.allclose(d0, d1, atol=1e-5) and torch.allclose(g0, g1, atol=1e-4)
+    R, t = m.net.kinematic(torch.zeros(2, m.dof))
+    x_world = p[None].repeat(2, 1, 1).requires_grad_(True)
+    for baked in (False, True):  # the networks, then the grids
+        if baked:
+            m.bake(24, cache=False)
+        outs = []
+        for rows in (0, 10 ** 9):  # selections only, dense only
+            monkeypatch.setattr(type(shapes), "DENSE_ROWS", rows)
+            d = shapes(x_part)
+            u = shapes.union_posed(x_world, R, t)
+            g, gw = torch.autograd.grad(d.sum() + u.sum(), (x_part, x_world))
+            outs.append((d.detach(), g, u.detach(), gw))
+        (d0, g0, u0, gw0), (d1, g1, u1, gw1) = outs
+        near = (x_part.detach() - shapes.bound_center).norm(dim=-1) - shapes.radius() < 2 * m.net.cfg.residual_reach
+        assert near.any() and (~near).any()  # both kinds of point are in the test
+        assert torch.allclose(d0, d1, atol=1e-5) and torch.allclose(g0, g1, atol=1e-4)
+        assert torch.allclose(u0, u1, atol=1e-5) and torch.allclose(gw0, gw1, atol=1e-4)
 
 
 def test_posed_parts_equal_the_part_frame_sdf(box_arm_run):

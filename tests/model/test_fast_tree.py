@@ -65,3 +65,22 @@ def test_a_parent_list_that_is_no_tree_is_refused():
     k = ChainKinematics(3)
     with pytest.raises(ValueError, match="do not form a tree"):
         k.set_tree([1, 2, 0], [False] * 3)
+
+
+def test_axis_angle_matrices_match_scipy_and_have_finite_gradients():
+    """Rodrigues' matrices against scipy's rotation vectors, on batched shapes, with gradients
+    in the axis and the angle."""
+    from scipy.spatial.transform import Rotation
+
+    from selfmodel.model.fast import axis_angle_matrix
+
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(4, 3, 3, generator=g, dtype=torch.float64), dim=-1)
+    angle = (torch.rand(4, 3, generator=g, dtype=torch.float64) * 2 - 1) * 3.0
+    axis.requires_grad_(True)
+    angle.requires_grad_(True)
+    R = axis_angle_matrix(axis, angle)
+    want = Rotation.from_rotvec((axis * angle[..., None]).detach().reshape(-1, 3).numpy()).as_matrix().reshape(4, 3, 3, 3)
+    assert R.shape == (4, 3, 3, 3) and np.allclose(R.detach().numpy(), want, atol=1e-12)
+    ga, gq = torch.autograd.grad(R[..., 0, 1].sum() + R[..., 2, 2].sum(), (axis, angle))
+    assert torch.isfinite(ga).all() and torch.isfinite(gq).all() and gq.abs().sum() > 0

@@ -87,18 +87,16 @@ def _fade(ball: torch.Tensor, reach: float) -> torch.Tensor:
 
 
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3)."""
+    """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3):
+    Rodrigues' ``c I + s [a]x + (1 - c) a a^T`` as three whole-matrix terms (the same values as
+    entry by entry, in a fifth of the operations: a touch search's small batches are paced by
+    the number of operations, forward and backward)."""
     x, y, z = axis.unbind(-1)
-    c, s = torch.cos(angle), torch.sin(angle)
-    C = 1 - c
-    return torch.stack(
-        [
-            torch.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
-            torch.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
-            torch.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1),
-        ],
-        -2,
-    )
+    zero = torch.zeros_like(x)
+    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis.shape[:-1], 3, 3)
+    c, s = torch.cos(angle)[..., None, None], torch.sin(angle)[..., None, None]
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
+    return c * eye + s * cross + (1 - c) * (axis.unsqueeze(-1) * axis.unsqueeze(-2))
 
 
 class ChainKinematics(nn.Module):
