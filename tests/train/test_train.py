@@ -135,6 +135,7 @@ def test_a_joint_the_estimate_missed_is_found_again_during_training(box_arm_data
     assert rec["names"] == ["turn"] and rec["prismatic"] == [False] and rec["parents"] == [-1], rec
     assert rec["at_fraction"] >= cfg.fast.rediscover_at
     assert rec["hand_over"]["turn"]["parent_part"] == 0, rec  # the base gave up the region the arm sweeps
+    assert rec["restarted_moments"] > 0, rec  # the found part's optimizer rows start afresh
     st = LearnedSelfModel.load(run).structure()
     assert st.joints[0].observed
     assert abs(st.joints[0].axis[2]) > np.cos(np.radians(3.0)), st.joints[0].axis

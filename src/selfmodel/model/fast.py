@@ -741,6 +741,18 @@ class FastSDFNet(nn.Module):
             self.shapes.weights[-1][k].zero_()
             self.shapes.biases[-1][k].zero_()
 
+    def joint_rows(self, joints) -> list[tuple[nn.Parameter, list[int]]]:
+        """The parameters of joints ``joints`` alone, with their rows: each joint's axis and
+        point (the chain's rows ``j``) and its part's network, ball and radius (the shapes' rows
+        ``j + 1``): what an optimizer restarts when those joints begin to learn."""
+        if self.cfg.kinematics != "chain":
+            raise ValueError("joint_rows needs the 'chain' kinematics")
+        j = [int(x) for x in joints]
+        parts = [x + 1 for x in j]
+        sh = self.shapes
+        return ([(self.chain.axis_raw, j), (self.chain.point, j)]
+                + [(p, parts) for p in (*sh.weights, *sh.biases, sh.bound_center, sh.bound_log_radius)])
+
     def hand_over(self, joints, normalizer: Normalizer, steps: int = 400, points: int = 8192, lr: float = 1e-3,
                   seed: int = 0) -> dict:
         """Make room for parts added after the start (:meth:`add_found_joints`): each one's parent

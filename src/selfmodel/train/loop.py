@@ -574,6 +574,9 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
             if rediscover_pending and frac >= cfg.fast.rediscover_at:
                 rediscover_pending = False
                 record["rediscovery"] = _rediscover(model, ds, train_idx, norm, cfg, frac)
+                if record["rediscovery"].get("joints"):
+                    record["rediscovery"]["restarted_moments"] = _restart_moments(
+                        opt, model.joint_rows(record["rediscovery"]["joints"]))
                 if dist.lead:
                     save()
                     last_ckpt = time.perf_counter()
@@ -643,6 +646,32 @@ def _rediscover(model, ds: Dataset, train_idx: np.ndarray, norm: Normalizer, cfg
                             for j, r in handed.items()}
     rec["seconds"] = round(time.perf_counter() - t0, 2)
     return rec
+
+
+def _restart_moments(opt: torch.optim.Optimizer, rows) -> int:
+    """Adam's moments of the rows ``rows`` ((parameter, row indices) pairs) as for rows that
+    start to learn now: the first moment 0, the second the mean of the other rows' (the usual
+    size of that parameter's gradients). Adam corrects its moments' start-up bias by the steps
+    of the whole tensor, so rows that got no gradient for most of them (a part found partway
+    through training) would otherwise step 3-6 times the learning rate for hundreds of steps
+    (m / sqrt(v) with both built from few gradients): the panda's second finger, found at 30%
+    of the budget, had its residual thrown 5 cm outward within 90 s and never was the union's
+    minimum again. Returns the number of rows restarted."""
+    n = 0
+    for p_, idx in rows:
+        st = opt.state.get(p_)
+        if not st or "exp_avg" not in st or not idx:
+            continue
+        others = [i for i in range(p_.shape[0]) if i not in set(idx)]
+        if not others:
+            continue
+        with torch.no_grad():
+            typical = st["exp_avg_sq"][others].mean(0)
+            for i in idx:
+                st["exp_avg"][i].zero_()
+                st["exp_avg_sq"][i].copy_(typical)
+                n += 1
+    return n
 
 
 REGISTERED_FRAME = "registered cameras"
