@@ -654,9 +654,10 @@ def _restart_moments(opt: torch.optim.Optimizer, rows) -> int:
     size of that parameter's gradients). Adam corrects its moments' start-up bias by the steps
     of the whole tensor, so rows that got no gradient for most of them (a part found partway
     through training) would otherwise step 3-6 times the learning rate for hundreds of steps
-    (m / sqrt(v) with both built from few gradients): the panda's second finger, found at 30%
-    of the budget, had its residual thrown 5 cm outward within 90 s and never was the union's
-    minimum again. Returns the number of rows restarted."""
+    (m / sqrt(v) with both built from few gradients). Without it, the panda's second finger,
+    found at 30% of the budget, had its residual thrown 5 cm outward within 90 s and never was
+    the union's minimum again; with it, in the next run, both fingers stayed the minimum at
+    some of their points to the end (one run each). Returns the number of rows restarted."""
     n = 0
     for p_, idx in rows:
         st = opt.state.get(p_)
