@@ -89,8 +89,8 @@ def _fade(ball: torch.Tensor, reach: float) -> torch.Tensor:
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices about unit ``axis`` (..., 3) by ``angle`` (...) -> (..., 3, 3):
     Rodrigues' ``c I + s [a]x + (1 - c) a a^T`` as three whole-matrix terms (the same values as
-    entry by entry, in a fifth of the operations: a touch search's small batches are paced by
-    the number of operations, forward and backward)."""
+    entry by entry, in about a fifth of the tensor operations; in an interleaved A/B the touch
+    searches, whose small batches are paced by the number of operations, gained 2-3%)."""
     x, y, z = axis.unbind(-1)
     zero = torch.zeros_like(x)
     cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis.shape[:-1], 3, 3)
@@ -244,6 +244,12 @@ def _quantize(grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     step = ((high - low) / 65534.0).clamp_min(1e-12)
     steps = torch.round((flat - low[:, None]) / step[:, None]).clamp_(0, 65534) - 32767.0
     return steps.to(torch.int16).reshape(grid.shape), low, step
+
+
+def _dequantize(steps: torch.Tensor, low: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Values from interpolated steps (any shape) and their part's ``low`` and ``step``
+    (broadcast against it): the inverse of :func:`_quantize`."""
+    return (steps + 32767.0) * step + low
 
 
 def _norm3(d: torch.Tensor) -> torch.Tensor:
@@ -439,10 +445,10 @@ class PartShapes(nn.Module):
             u = (x.float() - self.baked_centre[:, None]) / self.baked_half[:, None]
             offset = (torch.arange(K, device=x.device) * n**3).repeat_interleave(M)
             steps = _trilinear(flat, n, u.reshape(K * M, 3), offset).reshape(K, M)
-            return (steps + 32767.0) * self.baked_step[:, None] + self.baked_low[:, None]
+            return _dequantize(steps, self.baked_low[:, None], self.baked_step[:, None])
         u = (x.float() - self.baked_centre[k]) / self.baked_half[k]
         steps = _trilinear(flat, n, u, k * n**3)
-        return (steps + 32767.0) * self.baked_step[k] + self.baked_low[k]
+        return _dequantize(steps, self.baked_low[k], self.baked_step[k])
 
     def _mlp(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Residual of part ``k`` at its points (M, 3) -> (M,)."""
