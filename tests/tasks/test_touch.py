@@ -173,7 +173,7 @@ def test_the_search_adam_is_torch_adam_bit_for_bit():
 
 
 def test_each_task_fills_only_the_settings_left_unset(wx200):
-    """Starts, pool and early stop left at None take the task's own (touch-any, touch-EE, avoid
+    """Starts, pool, early stop and pruning left at None take the task's own (touch-any, touch-EE, avoid
     differ); a value the caller sets is kept; a bad task or value is refused."""
     from selfmodel.tasks.touch import TASK_DEFAULTS
 
@@ -190,7 +190,17 @@ def test_each_task_fills_only_the_settings_left_unset(wx200):
     avoid = TouchOptions(starts=8).for_task("avoid")
     assert (avoid.starts, avoid.pool, avoid.early_stop_m) == (8, TASK_DEFAULTS["avoid"]["pool"],
                                                               TASK_DEFAULTS["avoid"]["early_stop_m"])
-    for bad in ({"pool": 0}, {"early_stop_m": float("nan")}, {"early_stop_m": -1.0}):
+    # the pruning comes after the task's own number of steps: the SDF is asked about every start
+    # that many times, then about ``keep`` of them
+    for task, ask in (("any", lambda o: touch_any(counted, t.center_m, t.radius_m, o)),
+                      ("ee", lambda o: touch_ee(counted, t.center_m, t.radius_m, ee=counted.ee_position, lambda_ee=0.8,
+                                                lambda_sdf=0.2, options=o))):
+        pools.clear()
+        ask(TouchOptions(starts=20, pool=20, keep=4, iterations=8, early_stop_m=0.0))
+        after = TASK_DEFAULTS[task]["prune_after"]
+        assert pools == [20] * after + [4] * (9 - after), (task, pools)
+    assert TASK_DEFAULTS["ee"]["prune_after"] != TASK_DEFAULTS["any"]["prune_after"]
+    for bad in ({"pool": 0}, {"early_stop_m": float("nan")}, {"early_stop_m": -1.0}, {"prune_after": -1}):
         with pytest.raises(SelfModelError):
             TouchOptions(**bad)
     with pytest.raises(SelfModelError):

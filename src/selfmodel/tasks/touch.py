@@ -58,7 +58,7 @@ class TouchOptions:
     starts: int | None = None
     """Initial joint sets optimized at once: the best of ``pool`` by what ranks the answers
     (touch-any: the objective; touch-EE: the predicted EE distance, which needs no SDF). None:
-    the task's own (:data:`TASK_DEFAULTS`: touch-any 16, touch-EE 64, avoid's goal search 32)."""
+    the task's own (:data:`TASK_DEFAULTS`: touch-any 16, touch-EE 32, avoid's goal search 32)."""
     pool: int | None = None
     """Joint sets drawn (the home pose and seeded uniform draws) and scored once, without
     gradients, to choose the ``starts`` (a pool no larger than ``starts``: all of them start).
@@ -86,8 +86,9 @@ class TouchOptions:
     """After ``prune_after`` steps only this many starts (those with the lowest objective so
     far; at least four times ``early_stop_count``: the avoid task's goals need the spread) go on
     descending; 0: all of them to the end."""
-    prune_after: int = 5
-    """Steps every start descends before the pruning to ``keep``."""
+    prune_after: int | None = None
+    """Steps every start descends before the pruning to ``keep``. None: the task's own
+    (touch-any and avoid's goal search 5, touch-EE 2)."""
     seed: int = 0
     """Seed of the initial joint sets."""
 
@@ -102,6 +103,8 @@ class TouchOptions:
     def __post_init__(self) -> None:
         for name in ("keep", "prune_after"):
             v = getattr(self, name)
+            if v is None and name in TASK_DEFAULTS["any"]:
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise SelfModelError(f"touch option {name} must be an integer >= 0; got {v!r}")
         for name in ("starts", "pool", "iterations", "points", "early_stop_count"):
@@ -125,12 +128,15 @@ class TouchOptions:
 #: Measured on the wx200 fast model (40 touch-any and 20 avoid tasks of seed 777, one thread,
 #: busy host; the benchmarks use seed 0): touch-any with 16 of 512 and a 0.5 mm stop, mean 0.151 ->
 #: 0.093 s against 64 of 256 and 0.2 mm, true error 0.94 -> 0.72 mm; avoid's goal search with 32
-#: of 1024, mean 0.42 -> 0.33 s, 20 of 20 proposed and collision-free either way. Touch-EE keeps 64 of
-#: 256 (its pool is ranked without the SDF, so a larger pool buys little).
+#: of 1024, mean 0.42 -> 0.33 s, 20 of 20 proposed and collision-free either way. Touch-EE ranks its
+#: pool of 256 without the SDF (so a larger pool buys little) and stops within about five steps (its
+#: Gauss-Newton step): with 32 starts pruned to 16 after 2 steps instead of 64 after 5, the SDF is
+#: asked for about a third as many joint sets (40 tasks of seed 777, lambda 0.8/0.2, baked: the
+#: same true error, mean 0.23 mm, max 1.2 mm; the same iterations, 5.4 a task).
 TASK_DEFAULTS: dict[str, dict] = {
-    "any": {"starts": 16, "pool": 512, "early_stop_m": 5e-4},
-    "ee": {"starts": 64, "pool": 256, "early_stop_m": 2e-4},
-    "avoid": {"starts": 32, "pool": 1024, "early_stop_m": 2e-4},
+    "any": {"starts": 16, "pool": 512, "early_stop_m": 5e-4, "prune_after": 5},
+    "ee": {"starts": 32, "pool": 256, "early_stop_m": 2e-4, "prune_after": 2},
+    "avoid": {"starts": 32, "pool": 1024, "early_stop_m": 2e-4, "prune_after": 5},
 }
 
 
