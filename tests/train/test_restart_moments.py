@@ -48,3 +48,30 @@ def test_a_restart_leaves_the_other_rows_and_unknown_parameters_alone():
     assert torch.equal(opt.state[w]["exp_avg"][:2], kept["exp_avg"][:2])
     assert torch.equal(opt.state[w]["exp_avg"][2], torch.zeros(2))
     assert torch.allclose(opt.state[w]["exp_avg_sq"][2], kept["exp_avg_sq"][:2].mean(0))
+
+
+def test_a_row_restarted_from_its_own_gradient_steps_the_learning_rate_whatever_its_size():
+    """Row 1's gradients are 1,000 times smaller than row 0's (a slide's axis beside revolute
+    axes): restarted with the other rows' second moment it barely moves; restarted from its own
+    gradient, it steps about the learning rate."""
+    def late_row_steps(own: bool) -> torch.Tensor:
+        g = torch.Generator().manual_seed(0)
+        w = torch.nn.Parameter(torch.zeros(2, 4))
+        opt = torch.optim.Adam([w], lr=1e-3)
+        sizes = []
+        for step in range(600):
+            grad = (1.0 + 0.1 * torch.randn(2, 4, generator=g)) * torch.tensor([[1.0], [1e-3]])
+            if step < 500:
+                grad[1] = 0.0
+            if step == 500:
+                _restart_moments(opt, [(w, [1])], {id(w): grad.clone()} if own else None)
+            w.grad = grad
+            before = w.detach().clone()
+            opt.step()
+            if step >= 500:
+                sizes.append((w.detach() - before)[1].abs().mean() / 1e-3)
+        return torch.stack(sizes)
+
+    assert late_row_steps(own=False).max() < 0.01  # the premise: the others' moment freezes it
+    fresh = late_row_steps(own=True)
+    assert fresh.max() < 1.5 and fresh[50:].mean() > 0.5

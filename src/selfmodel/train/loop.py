@@ -575,8 +575,9 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 rediscover_pending = False
                 record["rediscovery"] = _rediscover(model, ds, train_idx, norm, cfg, frac)
                 if record["rediscovery"].get("joints"):
-                    record["rediscovery"]["restarted_moments"] = _restart_moments(
-                        opt, model.joint_rows(record["rediscovery"]["joints"]))
+                    rows = model.joint_rows(record["rediscovery"]["joints"])
+                    grads = _gradients(stepper, [p_ for p_, _ in rows], data_tr, _rng_restart(step), cfg, norm, dev)
+                    record["rediscovery"]["restarted_moments"] = _restart_moments(opt, rows, grads)
                 if dist.lead:
                     save()
                     last_ckpt = time.perf_counter()
@@ -648,29 +649,54 @@ def _rediscover(model, ds: Dataset, train_idx: np.ndarray, norm: Normalizer, cfg
     return rec
 
 
-def _restart_moments(opt: torch.optim.Optimizer, rows) -> int:
+def _gradients(model, params: list, data, rng, cfg: TrainConfig, norm: Normalizer, dev) -> dict:
+    """The training loss's gradient on one batch, for ``params`` (id -> tensor); nothing is
+    stepped and every gradient is cleared again."""
+    model.train()
+    x, t, q, kind, cam = (a.to(dev) for a in data.batch(rng, cfg.poses_per_step, cfg.points_per_pose))
+    for p_ in model.parameters():
+        p_.grad = None
+    _fast_loss(model, x, t, q, cfg, norm, kind, cam).backward()
+    out = {id(p_): p_.grad.detach().clone() for p_ in params if p_.grad is not None}
+    for p_ in model.parameters():
+        p_.grad = None
+    return out
+
+
+def _rng_restart(step: int) -> np.random.Generator:
+    """The batch that measures the restarted rows' gradients (seeded by the step)."""
+    return np.random.default_rng(np.random.SeedSequence([step, 41]))
+
+
+def _restart_moments(opt: torch.optim.Optimizer, rows, grads: dict | None = None) -> int:
     """Adam's moments of the rows ``rows`` ((parameter, row indices) pairs) as for rows that
-    start to learn now: the first moment 0, the second the mean of the other rows' (the usual
-    size of that parameter's gradients). Adam corrects its moments' start-up bias by the steps
-    of the whole tensor, so rows that got no gradient for most of them (a part found partway
-    through training) would otherwise step 3-6 times the learning rate for hundreds of steps
-    (m / sqrt(v) with both built from few gradients). Without it, the panda's second finger,
-    found at 30% of the budget, had its residual thrown 5 cm outward within 90 s and never was
-    the union's minimum again; with it, in the next run, both fingers stayed the minimum at
-    some of their points to the end (one run each). Returns the number of rows restarted."""
+    start to learn now: the first moment 0, the second the square of the row's own gradient
+    (``grads``: parameter id -> a gradient of the loss, :func:`_gradients`) or, for a
+    parameter without one, the mean of the other rows'. Adam corrects its moments' start-up
+    bias by the steps of the whole tensor, so rows that got no gradient for most of them (a part
+    found partway through training) would otherwise step 3-6 times the learning rate for
+    hundreds of steps (m / sqrt(v) with both built from few gradients): the panda's second
+    finger, found at 30% of the budget, had its residual thrown 5 cm outward within 90 s and
+    never was the union's minimum again. The other rows' mean is no measure of a row whose
+    gradients are of another size: a slide's axis moves its part by at most the slide's
+    travel (4 cm on the panda), and its gradient was 1,000 times the revolute axes' smaller,
+    so with their second moment the fingers' axes stood still (5.3 and 7.6 deg off for the
+    last 6 minutes of one run). Returns the number of rows restarted."""
     n = 0
+    grads = grads or {}
     for p_, idx in rows:
         st = opt.state.get(p_)
         if not st or "exp_avg" not in st or not idx:
             continue
+        own = grads.get(id(p_))
         others = [i for i in range(p_.shape[0]) if i not in set(idx)]
-        if not others:
+        if own is None and not others:
             continue
         with torch.no_grad():
-            typical = st["exp_avg_sq"][others].mean(0)
+            typical = st["exp_avg_sq"][others].mean(0) if others else None
             for i in idx:
                 st["exp_avg"][i].zero_()
-                st["exp_avg_sq"][i].copy_(typical)
+                st["exp_avg_sq"][i].copy_(own[i] * own[i] if own is not None else typical)
                 n += 1
     return n
 
