@@ -576,7 +576,7 @@ def _train(ds, out: Path, dev, dist: "Distributed", cfg: TrainConfig, resume: bo
                 record["rediscovery"] = _rediscover(model, ds, train_idx, norm, cfg, frac)
                 if record["rediscovery"].get("joints"):
                     rows = model.joint_rows(record["rediscovery"]["joints"])
-                    grads = _gradients(stepper, [p_ for p_, _ in rows], data_tr, _rng_restart(step), cfg, norm, dev)
+                    grads = _gradients(stepper, [p_ for p_, _ in rows], data_tr, _rng_restart(cfg.seed, step), cfg, norm, dev)
                     record["rediscovery"]["restarted_moments"] = _restart_moments(opt, rows, grads)
                 if dist.lead:
                     save()
@@ -663,9 +663,10 @@ def _gradients(model, params: list, data, rng, cfg: TrainConfig, norm: Normalize
     return out
 
 
-def _rng_restart(step: int) -> np.random.Generator:
-    """The batch that measures the restarted rows' gradients (seeded by the step)."""
-    return np.random.default_rng(np.random.SeedSequence([step, 41]))
+def _rng_restart(seed: int, step: int) -> np.random.Generator:
+    """The batch that measures the restarted rows' gradients (seeded by the run's seed and
+    the step; not the training's own stream)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, 41, step]))
 
 
 def _restart_moments(opt: torch.optim.Optimizer, rows, grads: dict | None = None) -> int:
@@ -679,7 +680,7 @@ def _restart_moments(opt: torch.optim.Optimizer, rows, grads: dict | None = None
     finger, found at 30% of the budget, had its residual thrown 5 cm outward within 90 s and
     never was the union's minimum again. The other rows' mean is no measure of a row whose
     gradients are of another size: a slide's axis moves its part by at most the slide's
-    travel (4 cm on the panda), and its gradient was 1,000 times the revolute axes' smaller,
+    travel (4 cm on the panda), and its gradient was 1,000 times smaller than the revolute axes',
     so with their second moment the fingers' axes stood still (5.3 and 7.6 deg off for the
     last 6 minutes of one run). Returns the number of rows restarted."""
     n = 0
