@@ -132,7 +132,9 @@ class TouchOptions:
 #: pool of 256 without the SDF (so a larger pool buys little) and stops within about five steps (its
 #: Gauss-Newton step): with 32 starts pruned to 16 after 2 steps instead of 64 after 5, the SDF is
 #: asked for about a third as many joint sets (40 tasks of seed 777, lambda 0.8/0.2, baked: the
-#: same true error, mean 0.23 mm, max 1.2 mm; the same iterations, 5.4 a task).
+#: same true error, mean 0.23 mm, max 1.2 mm; the same iterations, 5.4 a task). The time falls
+#: less than the work: 13-16% in an interleaved A/B in one process (60 tasks; a step's time is
+#: mostly its fixed number of small operations, not the batch).
 TASK_DEFAULTS: dict[str, dict] = {
     "any": {"starts": 16, "pool": 512, "early_stop_m": 5e-4, "prune_after": 5},
     "ee": {"starts": 32, "pool": 256, "early_stop_m": 2e-4, "prune_after": 2},
