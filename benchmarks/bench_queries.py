@@ -147,7 +147,7 @@ def _robot(name: str, work: Path, rounds: int, quick: bool) -> dict:
     t = time.perf_counter()
     models["baked"] = LearnedSelfModel.load(runs["fast"]).bake(cache=False)  # timed: not read from a cache
     bake = {"seconds": time.perf_counter() - t, "resolution": LearnedSelfModel.BAKE_RESOLUTION,
-            "grid_bytes": int(models["baked"].net.shapes.baked_grid.numel() * 4),
+            "grid_bytes": int(models["baked"].net.shapes.baked_grid.numel() * models["baked"].net.shapes.baked_grid.element_size()),
             **_baked_deviation(models["fast"], models["baked"], runs["fast"], quick)}
     robot = load_robot(name)
     try:
