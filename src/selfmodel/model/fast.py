@@ -742,6 +742,12 @@ class FastSDFNet(nn.Module):
         ch.axis_raw[ix] = torch.as_tensor(found.axes, **f32)
         ch.point[ix] = torch.as_tensor(normalizer.points_to_net(np.asarray(found.points_m)), **f32)
         self._set_balls(j + 1, found.part_centres_m, found.part_radii_m, normalizer)
+        # each starts as the largest ball it may be (its cap), which encloses its points: its
+        # RMS ball covers only its middle (a finger's ends lie at ~1.7 RMS radii), and a part is
+        # trained only where it is the union's minimum, so whatever its start leaves out stays
+        # its parent's; the free space around the part then shrinks it to its shape
+        ix = torch.as_tensor(j + 1, device=self.shapes.bound_center.device)
+        self.shapes.bound_log_radius[ix] = torch.log(self.shapes.max_radius[ix])
         # the part's network was fitted around an empty ball elsewhere: it starts again as its ball
         for k in j + 1:
             self.shapes.weights[-1][k].zero_()
@@ -818,6 +824,14 @@ class FastSDFNet(nn.Module):
                 before = sh.single(par, X)
                 dS = swept(X)
                 target = torch.maximum(before, -dS)
+                # the points the carve moves, weighed as much as all the others: under a plain
+                # mean of |error| they are a few percent of the samples, and an L1 fit leaves a
+                # minority where it was (measured on the panda: the hand's values on a finger's
+                # path moved by under 2 mm of the 32 the carve asks)
+                moved = dS < 0
+                w_moved = 0.5 / max(int(moved.sum()), 1)
+                w_kept = 0.5 / max(int((~moved).sum()), 1)
+                weight = torch.where(moved, torch.full_like(dS, w_moved), torch.full_like(dS, w_kept))
             params = [*sh.weights, *sh.biases]
             keep = [p_.detach().clone() for p_ in params]
             was = [p_.requires_grad for p_ in params]
@@ -829,7 +843,7 @@ class FastSDFNet(nn.Module):
                     for g_ in opt.param_groups:  # cosine decay: the last steps settle the values kept
                         g_["lr"] = lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * i / max(int(steps), 1))))
                     opt.zero_grad(set_to_none=True)
-                    (sh.single(par, X) - target).abs().mean().backward()
+                    ((sh.single(par, X) - target).abs() * weight).sum().backward()
                     opt.step()
             with torch.no_grad():
                 for p_, k0, g in zip(params, keep, was):  # only the parent's slice moves
